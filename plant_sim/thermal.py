@@ -67,7 +67,8 @@ class ModuleThermalParams:
                 raise ValueError(f"ModuleThermalParams.{name} must be > 0")
         if self.n_cells < 1 or self.n_transverse < 1 or self.n_transverse > self.n_cells:
             raise ValueError("need 1 <= n_transverse <= n_cells")
-        max_velocity_gain(self.transverse_pitch_m, self.diagonal_pitch_m, self.cell_diameter_m)
+        if self.transverse_pitch_ratio <= 1.0 or self.diagonal_pitch_ratio <= 1.0:
+            raise ValueError("pitches S_T/d and S_D/d must exceed 1 (cells may not overlap)")
 
     @property
     def transverse_pitch_m(self) -> float:
