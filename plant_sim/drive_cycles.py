@@ -1,0 +1,340 @@
+"""Drive cycles as 1 Hz speed traces, with optional road grade and key-off mask.
+
+Conventions (explicit, used everywhere in plant_sim):
+- ``time_s`` strictly 1 Hz (1 s steps), ``speed_mps`` >= 0.
+- ``grade_rad`` is the road angle theta in radians (positive uphill).  The vehicle model uses
+  m*g*sin(theta).  A user CSV gives ``grade`` as rise/run (tan(theta), i.e. percent / 100,
+  the usual highway convention and FASTSim's ``cycGrade``); it is converted with arctan.
+- ``key_off`` True marks seconds in which the vehicle is parked and switched off (e.g. the
+  FTP-75 hot soak): the powertrain draws no current there.
+- ``acceleration_mps2`` is the central difference (second order, ``numpy.gradient``;
+  one-sided first-order differences at the two ends).
+- ``distance_m`` is the trapezoid integral of speed.
+
+Built-ins: the EPA cycles stored in ``data/cycles`` (see PROVENANCE.md there), ``4xus06`` and
+the Calgary–Vancouver route at 90 km/h built from ``data/route`` (a profile reconstructed from
+published summit and town elevations, not a measured trace).  Any ``NxNAME`` (e.g. ``2xudds``)
+repeats a built-in N times.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+CYCLE_DIR = DATA_DIR / "cycles"
+ROUTE_PROFILE_CSV = DATA_DIR / "route" / "calgary_vancouver_profile.csv"
+
+_EPA_FILES = {
+    "udds": "udds.csv",
+    "ftp75": "ftp75.csv",
+    "ftp75_with_soak": "ftp75_with_soak.csv",
+    "us06": "us06.csv",
+    "hwfet": "hwfet.csv",
+}
+# FTP-75 hot soak: vehicle parked and off for 1370 <= t < 1970 s (40 CFR 86; data/cycles/PROVENANCE.md)
+_FTP_SOAK_S = (1370.0, 1970.0)
+
+# Validation limits for user cycles (chosen to catch unit mistakes, e.g. km/h in a m/s column).
+MAX_SPEED_MPS = 70.0     # 252 km/h
+MAX_GRADE = 0.35         # rise/run; steepest public roads are ~0.35
+_TIME_STEP_TOL_S = 1e-6
+
+_REPEAT_RE = re.compile(r"^(\d+)x([a-z0-9_]+)$")
+
+
+class DriveCycleError(ValueError):
+    """A drive cycle (file or arrays) that violates the 1 Hz / non-negative / finite rules."""
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class DriveCycle:
+    """A 1 Hz speed trace.  Arrays are read-only copies; build new cycles with the methods."""
+
+    name: str
+    time_s: np.ndarray
+    speed_mps: np.ndarray
+    grade_rad: np.ndarray = field(default=None)  # type: ignore[assignment]
+    key_off: np.ndarray = field(default=None)    # type: ignore[assignment]
+    source: str = ""
+
+    def __post_init__(self):
+        t = np.asarray(self.time_s, dtype=float)
+        v = np.asarray(self.speed_mps, dtype=float)
+        n = t.size
+        g = np.zeros(n) if self.grade_rad is None else np.asarray(self.grade_rad, dtype=float)
+        k = np.zeros(n, dtype=bool) if self.key_off is None else np.asarray(self.key_off, dtype=bool)
+        where = f"drive cycle '{self.name}'"
+        if t.ndim != 1 or n < 2:
+            raise DriveCycleError(f"{where}: needs a 1-D time axis with at least 2 samples, got shape {t.shape}")
+        for label, arr in (("speed_mps", v), ("grade_rad", g), ("key_off", k)):
+            if arr.shape != t.shape:
+                raise DriveCycleError(f"{where}: {label} has shape {arr.shape}, time_s has {t.shape}")
+        _check_values(where, t, v, np.tan(g), k, row_of=lambda i: f"sample {i}")
+        object.__setattr__(self, "time_s", _readonly(t))
+        object.__setattr__(self, "speed_mps", _readonly(v))
+        object.__setattr__(self, "grade_rad", _readonly(g))
+        object.__setattr__(self, "key_off", _readonly(k))
+
+    # ---------------------------------------------------------------- construction
+    @staticmethod
+    def names() -> list[str]:
+        """Names accepted by :meth:`load` (besides file paths and ``NxNAME`` repeats)."""
+        return [*_EPA_FILES, "4xus06", "calgary_vancouver"]
+
+    @classmethod
+    def load(cls, name_or_path: str | Path) -> "DriveCycle":
+        """A built-in by name (case-insensitive, see :meth:`names`), ``NxNAME`` or a CSV path."""
+        if isinstance(name_or_path, Path) or str(name_or_path).lower().endswith(".csv"):
+            return cls.from_csv(name_or_path)
+        key = str(name_or_path).strip().lower()
+        if key in _EPA_FILES:
+            cyc = cls.from_csv(CYCLE_DIR / _EPA_FILES[key], name=key,
+                               source=f"EPA schedule via FASTSim 2.1.5, data/cycles/{_EPA_FILES[key]}")
+            if key == "ftp75_with_soak":
+                soak = (cyc.time_s >= _FTP_SOAK_S[0]) & (cyc.time_s < _FTP_SOAK_S[1])
+                cyc = cyc._replace(key_off=soak, source=cyc.source + "; key-off 1370 <= t < 1970 s")
+            return cyc
+        if key == "calgary_vancouver":
+            return calgary_vancouver()
+        m = _REPEAT_RE.match(key)
+        if m and m.group(2) in cls.names() and int(m.group(1)) >= 1:
+            base = cls.load(m.group(2))
+            return base.repeat(int(m.group(1)))._replace(name=key)
+        if Path(str(name_or_path)).exists():
+            return cls.from_csv(name_or_path)
+        raise DriveCycleError(
+            f"unknown drive cycle '{name_or_path}': use one of {cls.names()}, 'NxNAME' "
+            f"(e.g. '2xudds') or a path to a CSV file with header time_s,speed_mps[,grade[,key_off]]")
+
+    @classmethod
+    def from_csv(cls, path: str | Path, name: str | None = None, source: str | None = None) -> "DriveCycle":
+        """Read ``time_s,speed_mps[,grade[,key_off]]`` (grade = rise/run, key_off = 0/1).
+
+        Errors name the file and the 1-based line number of the offending row."""
+        path = Path(path)
+        if not path.is_file():
+            raise DriveCycleError(f"{path}: drive-cycle file not found")
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows:
+            raise DriveCycleError(f"{path}: empty file, expected header time_s,speed_mps[,grade[,key_off]]")
+        header = [h.strip().lower() for h in rows[0]]
+        allowed = (["time_s", "speed_mps"], ["time_s", "speed_mps", "grade"],
+                   ["time_s", "speed_mps", "grade", "key_off"])
+        if header not in allowed:
+            raise DriveCycleError(f"{path} line 1: header {rows[0]} not one of "
+                                  f"{[','.join(a) for a in allowed]}")
+        ncol = len(header)
+        data, lines = [], []
+        for lineno, row in enumerate(rows[1:], start=2):
+            if not row or all(not c.strip() for c in row):
+                continue  # tolerate blank lines (e.g. trailing newline)
+            if len(row) != ncol:
+                raise DriveCycleError(f"{path} line {lineno}: expected {ncol} values "
+                                      f"({','.join(header)}), got {len(row)}: {row}")
+            try:
+                data.append([float(c) for c in row])
+            except ValueError:
+                raise DriveCycleError(f"{path} line {lineno}: non-numeric value in {row}") from None
+            lines.append(lineno)
+        if len(data) < 2:
+            raise DriveCycleError(f"{path}: needs at least 2 data rows, got {len(data)}")
+        arr = np.asarray(data, dtype=float)
+        t, v = arr[:, 0], arr[:, 1]
+        grade = arr[:, 2] if ncol >= 3 else np.zeros(len(t))
+        key_raw = arr[:, 3] if ncol == 4 else np.zeros(len(t))
+        bad_key = np.flatnonzero(~np.isin(key_raw, (0.0, 1.0)))
+        if bad_key.size:
+            i = bad_key[0]
+            raise DriveCycleError(f"{path} line {lines[i]}: key_off must be 0 or 1, got {key_raw[i]}")
+        key = key_raw.astype(bool)
+        _check_values(str(path), t, v, grade, key, row_of=lambda i: f"line {lines[i]}")
+        return cls(name=name or path.stem, time_s=t, speed_mps=v, grade_rad=np.arctan(grade),
+                   key_off=key, source=source or str(path))
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write the cycle in the user format (grade as rise/run, key_off as 0/1)."""
+        path = Path(path)
+        with path.open("w", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(["time_s", "speed_mps", "grade", "key_off"])
+            for t, v, g, k in zip(self.time_s, self.speed_mps, np.tan(self.grade_rad), self.key_off):
+                w.writerow([repr(float(t)), repr(float(v)), repr(float(g)), int(k)])
+        return path
+
+    def _replace(self, **changes) -> "DriveCycle":
+        kw = dict(name=self.name, time_s=self.time_s, speed_mps=self.speed_mps,
+                  grade_rad=self.grade_rad, key_off=self.key_off, source=self.source)
+        kw.update(changes)
+        return DriveCycle(**kw)
+
+    def repeat(self, n: int) -> "DriveCycle":
+        """The cycle n times back to back with continuous time.
+
+        Each copy after the first drops its first sample, which coincides with the previous
+        copy's last one, so n copies of a D-second cycle last n*D seconds (4 x US06 = 2400 s).
+        That is only continuous if the cycle ends at the speed it starts with."""
+        if not isinstance(n, (int, np.integer)) or n < 1:
+            raise DriveCycleError(f"repeat(n): n must be an integer >= 1, got {n!r}")
+        if abs(self.speed_mps[-1] - self.speed_mps[0]) > 1e-9:
+            raise DriveCycleError(
+                f"drive cycle '{self.name}': repeat() needs the end speed to equal the start speed "
+                f"(got {self.speed_mps[0]} -> {self.speed_mps[-1]} m/s)")
+        d = self.duration_s
+        t = [self.time_s] + [self.time_s[1:] + k * d for k in range(1, n)]
+        pick = lambda a: np.concatenate([a] + [a[1:]] * (n - 1))  # noqa: E731
+        return DriveCycle(name=f"{n}x{self.name}", time_s=np.concatenate(t), speed_mps=pick(self.speed_mps),
+                          grade_rad=pick(self.grade_rad), key_off=pick(self.key_off),
+                          source=f"{n} x ({self.source})")
+
+    # ---------------------------------------------------------------- derived quantities
+    def __len__(self) -> int:
+        return int(self.time_s.size)
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1] - self.time_s[0])
+
+    @property
+    def distance_m(self) -> float:
+        """Trapezoid integral of speed (m)."""
+        return float(np.trapezoid(self.speed_mps, self.time_s))
+
+    @property
+    def odometer_m(self) -> np.ndarray:
+        """Cumulative distance at each sample (trapezoid), starting at 0."""
+        v = self.speed_mps
+        return np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(self.time_s))))
+
+    @property
+    def acceleration_mps2(self) -> np.ndarray:
+        """Central difference dv/dt (second order inside, one-sided at both ends)."""
+        return np.gradient(self.speed_mps, self.time_s)
+
+    @property
+    def elevation_change_m(self) -> float:
+        """Net climb implied by the grade: trapezoid integral of v*sin(theta) (m)."""
+        return float(np.trapezoid(self.speed_mps * np.sin(self.grade_rad), self.time_s))
+
+    @property
+    def max_speed_mps(self) -> float:
+        return float(self.speed_mps.max())
+
+    def summary(self) -> dict:
+        return {"name": self.name, "samples": len(self), "duration_s": self.duration_s,
+                "distance_km": self.distance_m / 1e3, "max_speed_mps": self.max_speed_mps,
+                "mean_speed_mps": self.distance_m / self.duration_s,
+                "elevation_change_m": self.elevation_change_m,
+                "max_grade_pct": float(np.max(np.abs(np.tan(self.grade_rad)))) * 100.0,
+                "key_off_s": int(self.key_off.sum())}
+
+
+def _check_values(where: str, t, v, grade, key_off, row_of) -> None:
+    """Shared validation; ``row_of(i)`` names sample i (file line or array index)."""
+    for label, arr in (("time_s", t), ("speed_mps", v), ("grade", grade)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            i = bad[0]
+            raise DriveCycleError(f"{where} {row_of(i)}: {label} is not finite ({arr[i]})")
+    steps = np.diff(t)
+    bad = np.flatnonzero(np.abs(steps - 1.0) > _TIME_STEP_TOL_S)
+    if bad.size:
+        i = bad[0] + 1
+        raise DriveCycleError(f"{where} {row_of(i)}: time must increase by exactly 1 s per row (1 Hz), "
+                              f"got {t[i - 1]} -> {t[i]} s")
+    bad = np.flatnonzero((v < 0.0) | (v > MAX_SPEED_MPS))
+    if bad.size:
+        i = bad[0]
+        raise DriveCycleError(f"{where} {row_of(i)}: speed_mps {v[i]} outside [0, {MAX_SPEED_MPS}] m/s")
+    bad = np.flatnonzero(np.abs(grade) > MAX_GRADE)
+    if bad.size:
+        i = bad[0]
+        raise DriveCycleError(f"{where} {row_of(i)}: grade {grade[i]} (rise/run) outside "
+                              f"[-{MAX_GRADE}, {MAX_GRADE}]")
+    bad = np.flatnonzero(key_off & (v > 0.0))
+    if bad.size:
+        i = bad[0]
+        raise DriveCycleError(f"{where} {row_of(i)}: key_off = 1 while speed_mps = {v[i]} > 0")
+
+
+# -------------------------------------------------------------------- Calgary–Vancouver
+def load_route_profile(path: str | Path = ROUTE_PROFILE_CSV) -> tuple[np.ndarray, np.ndarray]:
+    """(distance_m, elevation_m) of a piecewise-linear route profile CSV
+    (``distance_km,elevation_m[,name]``, distances strictly increasing)."""
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames is None or not {"distance_km", "elevation_m"} <= set(reader.fieldnames):
+            raise DriveCycleError(f"{path} line 1: header must contain distance_km,elevation_m")
+        d, z = [], []
+        for lineno, row in enumerate(reader, start=2):
+            try:
+                d.append(float(row["distance_km"]) * 1e3)
+                z.append(float(row["elevation_m"]))
+            except (TypeError, ValueError):
+                raise DriveCycleError(f"{path} line {lineno}: non-numeric distance/elevation {row}") from None
+            if not (math.isfinite(d[-1]) and math.isfinite(z[-1])):
+                raise DriveCycleError(f"{path} line {lineno}: distance/elevation not finite")
+            if len(d) > 1 and d[-1] <= d[-2]:
+                raise DriveCycleError(f"{path} line {lineno}: distance_km must increase strictly")
+    if len(d) < 2 or d[0] != 0.0:
+        raise DriveCycleError(f"{path}: need >= 2 points starting at distance_km = 0")
+    return np.asarray(d), np.asarray(z)
+
+
+def route_cycle(distance_m: np.ndarray, elevation_m: np.ndarray, *, cruise_mps: float,
+                accel_mps2: float, name: str, source: str) -> DriveCycle:
+    """Drive a piecewise-linear profile at constant speed, ramping from and to rest.
+
+    Speed v(t) = min(a*t, v_cruise, a*(T - t)); T is the smallest whole second whose
+    trapezoid distance reaches the route length.  The grade each second is dz/ds of the
+    profile segment containing the odometer distance s(t); s is along the road so
+    dz/ds = sin(theta)."""
+    if not (0.0 < cruise_mps <= MAX_SPEED_MPS) or not (0.0 < accel_mps2 <= 10.0):
+        raise DriveCycleError(f"route cycle '{name}': cruise_mps in (0, {MAX_SPEED_MPS}] and "
+                              f"accel_mps2 in (0, 10] required, got {cruise_mps}, {accel_mps2}")
+    length_m = float(distance_m[-1] - distance_m[0])
+
+    def speeds(T: int) -> np.ndarray:
+        t = np.arange(T + 1, dtype=float)
+        return np.minimum.reduce([accel_mps2 * t, np.full_like(t, cruise_mps), accel_mps2 * (T - t)])
+
+    ramp_s = cruise_mps / accel_mps2
+    T = max(2, int(math.ceil(length_m / cruise_mps + ramp_s)) - 2)
+    while np.trapezoid(speeds(T)) < length_m:
+        T += 1
+    v = speeds(T)
+    t = np.arange(T + 1, dtype=float)
+    s = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]))))
+    slope = np.diff(elevation_m) / np.diff(distance_m)
+    seg = np.clip(np.searchsorted(distance_m, s, side="right") - 1, 0, slope.size - 1)
+    if np.any(np.abs(slope) >= 1.0):
+        raise DriveCycleError(f"route cycle '{name}': profile slope |dz/ds| >= 1 is not a road")
+    return DriveCycle(name=name, time_s=t, speed_mps=v, grade_rad=np.arcsin(slope[seg]), source=source)
+
+
+def calgary_vancouver(cruise_mps: float = 25.0, accel_mps2: float = 1.0) -> DriveCycle:
+    """Calgary -> Vancouver (976 km, Hwy 1 / Coquihalla) at 90 km/h, ~10.85 h.
+
+    The elevation profile is reconstructed from published summit and town elevations
+    (data/route/PROVENANCE.md): net 1048 m -> 10 m, average grades <= ~2.5 %."""
+    d, z = load_route_profile()
+    return route_cycle(d, z, cruise_mps=cruise_mps, accel_mps2=accel_mps2, name="calgary_vancouver",
+                       source="data/route/calgary_vancouver_profile.csv (reconstructed profile) "
+                              f"at {cruise_mps} m/s, ramps {accel_mps2} m/s^2")
