@@ -25,6 +25,7 @@ import functools
 import math
 import statistics
 import threading
+import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,6 +92,7 @@ class _Spec:
     cycle_time_s: float
     ranges: Mapping[str, tuple[float, float, float]]      # signal -> (min, max, tolerance)
     data_signals: tuple[str, ...]                          # everything but counter and CRC
+    data_signal_set: frozenset[str]
 
 
 def _build_specs(db: cantools.database.Database, source: str) -> dict[str, _Spec]:
@@ -121,7 +123,8 @@ def _build_specs(db: cantools.database.Database, source: str) -> dict[str, _Spec
         specs[msg.name] = _Spec(
             message=msg, counter_signal=counter, crc_signal=crc, crc_byte=k.start // 8,
             cycle_time_s=msg.cycle_time / 1000.0, ranges=ranges,
-            data_signals=tuple(n for n in sigs if n not in (counter, crc)))
+            data_signals=tuple(n for n in sigs if n not in (counter, crc)),
+            data_signal_set=frozenset(n for n in sigs if n not in (counter, crc)))
     return specs
 
 
@@ -148,7 +151,13 @@ def _specs_for(db: cantools.database.Database | str | Path | None) -> tuple[
         cantools.database.Database, dict[str, _Spec]]:
     if db is None or isinstance(db, (str, Path)):
         return _load(str(Path(db or DEFAULT_DBC_PATH).resolve()))
-    return db, _build_specs(db, "database")
+    specs = _SPEC_CACHE.get(db)
+    if specs is None:
+        specs = _SPEC_CACHE[db] = _build_specs(db, "database")
+    return db, specs
+
+
+_SPEC_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _lookup(specs: Mapping[str, _Spec], name: str) -> _Spec:
@@ -217,6 +226,7 @@ class Packer:
 
     Values are physical (DBC units) or a value-table name; an out-of-range,
     missing or unknown signal raises :class:`CodecError` naming it and its range.
+    One Packer per sending thread (the counters are not locked).
     """
 
     def __init__(self, sender: str, db=None):
@@ -245,22 +255,20 @@ class Packer:
             raise CodecError(f"unknown message {message_name!r}; {self.sender} sends "
                              f"{sorted(self._specs)}")
         msg = spec.message
-        missing = [n for n in spec.data_signals if n not in signals]
-        unknown = [n for n in signals if n not in spec.data_signals]
-        if missing or unknown:
+        if signals.keys() != spec.data_signal_set:
+            missing = [n for n in spec.data_signals if n not in signals]
+            unknown = [n for n in signals if n not in spec.data_signal_set]
             raise CodecError(f"{message_name}: missing signals {missing}, unknown signals "
                              f"{unknown}; expected exactly {list(spec.data_signals)}")
         values: dict[str, int | float | str] = {}
-        for name in spec.data_signals:
-            sig = msg.get_signal_by_name(name)
-            where = f"{message_name}.{name}"
-            value = _plain(signals[name], where, sig)
-            if not isinstance(value, str):
-                lo, hi, _ = spec.ranges[name]
-                if not lo <= value <= hi:
-                    unit = f" {sig.unit}" if sig.unit else ""
-                    raise CodecError(f"{where} = {value:g}{unit} is outside its DBC range "
-                                     f"[{lo:g}, {hi:g}]{unit}")
+        ranges = spec.ranges
+        for name, value in signals.items():
+            if type(value) is not float and type(value) is not int:   # bool, numpy, str
+                value = _plain(value, f"{message_name}.{name}", msg.get_signal_by_name(name))
+            if type(value) is not str:
+                lo, hi, _ = ranges[name]
+                if not lo <= value <= hi:       # also False for NaN
+                    raise CodecError(self._range_message(msg, name, value, lo, hi))
             values[name] = value
         seq = self._counters[message_name] if counter is None else int(counter)
         if not 0 <= seq < COUNTER_MODULO:
@@ -268,13 +276,24 @@ class Packer:
         values[spec.counter_signal] = seq
         values[spec.crc_signal] = 0
         try:
-            data = bytearray(msg.encode(values, scaling=True, padding=False, strict=True))
+            # ranges are checked above against the same DBC min/max as cantools' strict
+            # mode, with clearer messages; strict=True would double the cost of a pack
+            data = bytearray(msg.encode(values, scaling=True, padding=False, strict=False))
         except (cantools.database.EncodeError, ValueError, KeyError) as exc:
             raise CodecError(f"{message_name}: {exc}") from exc
         data[spec.crc_byte] = e2e_crc(msg.frame_id, data, spec.crc_byte)
         if counter is None:
             self._counters[message_name] = (seq + 1) % COUNTER_MODULO
         return Frame(message_name, msg.frame_id, bytes(data))
+
+    @staticmethod
+    def _range_message(msg, name: str, value: float, lo: float, hi: float) -> str:
+        where = f"{msg.name}.{name}"
+        if not math.isfinite(value):
+            return f"{where} = {value!r}: must be finite"
+        unit = msg.get_signal_by_name(name).unit
+        unit = f" {unit}" if unit else ""
+        return f"{where} = {value:g}{unit} is outside its DBC range [{lo:g}, {hi:g}]{unit}"
 
 
 # ---------------------------------------------------------------------- receiving

@@ -199,6 +199,8 @@ def test_pack_roundtrip_counter_and_crc(cdb):
                     bytes([m.frame_id & 0xFF, m.frame_id >> 8]) + f.data[:7])
                 for k, v in values.items():
                     assert decoded[k] == pytest.approx(v, abs=m.get_signal_by_name(k).scale / 2)
+                assert f.data == m.encode({**values, f"{name}_Counter": i % 16,
+                                           f"{name}_CRC": decoded[f"{name}_CRC"]}, strict=True)
             msg = f.to_message(timestamp=1.5, channel="vcan0")
             assert (msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.timestamp) == \
                 (m.frame_id, f.data, False, 1.5)
