@@ -12,9 +12,13 @@ Two plants share one interface (``rhs``, ``heat_flows``, ``step``):
 
 Inputs: cell current (A), inlet (cabin) air temperature (degC), fan air velocity
 (m/s), cell resistance (ohm, from the electrical model).  State: module
-temperature (degC).  Inputs are held over a step (zero-order hold); the step is
-classic RK4, whose error at the rig's 10 ms and the MIL's 1 s steps is negligible
-against the module's ~10^3 s time constant.
+temperature (degC).  Inputs are held over a step (zero-order hold).  Within a
+step the heat-transfer coefficients are frozen at the step's start (air properties
+move ~0.3 %/K and the module moves < 0.01 K per 1 s step), which makes the
+equation linear in T; it is then integrated exactly (exponential step).  That is
+accurate at the rig's 10 ms and the MIL's 1 s alike, and costs one evaluation of
+the correlations per step (the plant's real-time budget).  ``step_rk4`` keeps the
+classic RK4 on the full nonlinear right-hand side as the reference.
 
 Fan velocity: the thesis's control input V is the air velocity delivered by the
 fan (24 m/s for the existing Prius fan, its duct measured as 2 x 4.5 x 5.5 cm^2,
@@ -138,7 +142,20 @@ class _LumpedModule:
 
     def step(self, temp_c: float, dt_s: float, current_a: float, inlet_temp_c: float,
              velocity_mps: float, resistance_ohm: float) -> float:
-        """Module temperature after ``dt_s`` with the inputs held (classic RK4)."""
+        """Module temperature after ``dt_s``: inputs held, conductance frozen at the step's
+        start, exact solution of C dT/dt = Q_gen - UA (T - T_in)."""
+        f = self.heat_flows(temp_c, current_a, inlet_temp_c, velocity_mps, resistance_ohm)
+        d = temp_c - inlet_temp_c
+        if abs(d) < 1e-9:                      # no driving difference: UA undefined, use the rate
+            return temp_c + dt_s * f.net_w / self.heat_capacity_jpk
+        ua = f.transferred_w / d
+        rate = ua / self.heat_capacity_jpk
+        t_ss = inlet_temp_c + f.joule_w / ua
+        return t_ss + (temp_c - t_ss) * math.exp(-rate * dt_s)
+
+    def step_rk4(self, temp_c: float, dt_s: float, current_a: float, inlet_temp_c: float,
+                 velocity_mps: float, resistance_ohm: float) -> float:
+        """Module temperature after ``dt_s`` with the inputs held (classic RK4, full rhs)."""
         args = (current_a, inlet_temp_c, velocity_mps, resistance_ohm)
         k1 = self.rhs(temp_c, *args)
         k2 = self.rhs(temp_c + 0.5 * dt_s * k1, *args)

@@ -145,10 +145,14 @@ def test_integrator_is_accurate_at_10ms_and_1s():
             temp = m.step(temp, dt, *args)
         return temp
 
-    ref = run(0.5 / 8)
-    assert run(0.01) == pytest.approx(ref, abs=1e-6)
-    assert run(1.0) == pytest.approx(ref, abs=1e-6)
-    assert run(1.0) > 31.0
+    temp = 30.0                                   # reference: RK4 on the full nonlinear rhs
+    for _ in range(int(300.0 / 0.05)):
+        temp = m.step_rk4(temp, 0.05, *args)
+    ref = temp
+    assert run(0.01) == pytest.approx(ref, abs=1e-4)
+    assert run(1.0) == pytest.approx(ref, abs=1e-4)
+    assert run(10.0) == pytest.approx(ref, abs=1e-3)
+    assert ref > 31.0
 
 
 def test_autonomie_conductance_matches_high_fidelity_at_the_existing_fan():

@@ -1,0 +1,43 @@
+# btms-hil - the two set-up commands of the README are `make demo` and `make test`.
+# Everything is installed into ./.venv; the VM for real SocketCAN is cached in ./.cache/vm.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+
+.PHONY: install demo test test-host test-vcan vm-setup bench bench-quick clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -e '.[test,bench]'
+	touch $@
+
+install: $(VENV)/.installed
+
+## The main job: a short HIL demo on the embedded defaults, ending with its report.
+demo: install
+	$(PY) -m btms_hil.demo
+
+## The whole suite: host tests, then the real-vcan0 tests (directly, or inside the VM).
+test: install
+	$(PY) -m pytest -q -m "not vcan"
+	$(MAKE) --no-print-directory test-vcan
+	$(MAKE) --no-print-directory bench-quick
+
+test-host: install
+	$(PY) -m pytest -q -m "not vcan"
+
+vm-setup:
+	bash launch_scripts/vm/setup.sh
+
+test-vcan: install
+	bash launch_scripts/run-vcan-tests
+
+bench: install
+	$(PY) benchmarks/bench_nmpc.py
+
+bench-quick: install
+	$(PY) benchmarks/bench_nmpc.py --quick
+
+clean:
+	rm -rf $(VENV) .cache runs

@@ -1,0 +1,188 @@
+"""Run records: time series, summary metrics, CSV / PNG / table writers.
+
+One ``RunRecord`` per closed-loop run (MIL or HIL), sampled at the controller's
+sample time.  The summary is what a BTMS engineer compares between controllers:
+peak and final temperature, time above the 40 degC limit, RMS tracking error, fan
+effort (integral of V^2) and fan energy proxy (integral of V^3, fan power scales with
+the cube of velocity), tempering energy and final SOC for the EV, the closed-loop
+cost of the thesis's objective, and the per-step turnaround distribution.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: columns of a run's time-series CSV, in order
+COLUMNS = (
+    "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
+    "tempering_power_w", "status", "iterations", "fallback", "turnaround_s", "cost",
+)
+
+
+@dataclass
+class RunRecord:
+    """A closed-loop run, one row per controller sample (rows appended as the run goes)."""
+
+    label: str
+    temp_limit_c: float = 40.0
+    temp_ref_c: float = 25.0
+    rows: list = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+    def append(self, **row) -> None:
+        self.rows.append(row)
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array([r.get(name, math.nan) for r in self.rows], dtype=float)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def _pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else math.nan
+
+
+def summarize(rec: RunRecord, closed_loop_cost: float = math.nan) -> dict:
+    """Summary metrics of one run (integrals by the rectangle rule at the sample time)."""
+    t = rec.column("time_s")
+    if t.size == 0:
+        return {"label": rec.label, "samples": 0}
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if t.size > 1 else 1.0))
+    temp = rec.column("module_temp_c")
+    v = rec.column("fan_velocity_mps")
+    p = rec.column("tempering_power_w")
+    ta = rec.column("turnaround_s")
+    ta = ta[np.isfinite(ta)]
+    soc = rec.column("soc")
+    above = temp > rec.temp_limit_c
+    return {
+        "label": rec.label,
+        "samples": int(t.size),
+        "duration_s": float(t[-1] - t[0] + dt[-1]),
+        "peak_temp_c": float(np.max(temp)),
+        "final_temp_c": float(temp[-1]),
+        "time_above_limit_s": float(np.sum(dt[above])),
+        "rms_tracking_error_k": float(np.sqrt(np.mean((temp - rec.temp_ref_c) ** 2))),
+        "fan_effort_m2ps": float(np.sum(v ** 2 * dt)),        # integral V^2 dt  (m^2/s)
+        "fan_energy_m3ps2": float(np.sum(v ** 3 * dt)),       # integral V^3 dt  (m^3/s^2)
+        "tempering_energy_wh": float(np.sum(np.nan_to_num(p) * dt) / 3600.0),
+        "final_soc": float(soc[-1]) if np.isfinite(soc[-1]) else math.nan,
+        "closed_loop_cost": float(closed_loop_cost),
+        "fallback_samples": int(np.nansum(rec.column("fallback"))),
+        "turnaround_p50_ms": _pct(ta, 50) * 1e3,
+        "turnaround_p99_ms": _pct(ta, 99) * 1e3,
+        "turnaround_max_ms": float(np.max(ta)) * 1e3 if ta.size else math.nan,
+    }
+
+
+class CsvStream:
+    """Row-by-row CSV writer that flushes every row, so an interrupted run keeps what it recorded."""
+
+    def __init__(self, path: str | Path, columns=COLUMNS):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("w", newline="")
+        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
+        self._w.writeheader()
+        self._fh.flush()
+
+    def write(self, row: dict) -> None:
+        self._w.writerow({k: _fmt(v) for k, v in row.items()})
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, bool):
+        return int(v)
+    return v
+
+
+def write_csv(rec: RunRecord, path: str | Path) -> Path:
+    with CsvStream(path) as s:
+        for r in rec.rows:
+            s.write(r)
+    return Path(path)
+
+
+SUMMARY_COLUMNS = (
+    ("label", "run", "{}"),
+    ("peak_temp_c", "peak T [C]", "{:.2f}"),
+    ("final_temp_c", "final T [C]", "{:.2f}"),
+    ("time_above_limit_s", ">40C [s]", "{:.0f}"),
+    ("rms_tracking_error_k", "RMS err [K]", "{:.2f}"),
+    ("fan_effort_m2ps", "intV^2 [m2/s]", "{:.4g}"),
+    ("fan_energy_m3ps2", "intV^3 [m3/s2]", "{:.4g}"),
+    ("closed_loop_cost", "cost J", "{:.5g}"),
+    ("turnaround_p50_ms", "TA p50 [ms]", "{:.3f}"),
+    ("turnaround_p99_ms", "TA p99 [ms]", "{:.3f}"),
+    ("turnaround_max_ms", "TA max [ms]", "{:.3f}"),
+)
+EV_COLUMNS = (
+    ("tempering_energy_wh", "temper E [Wh]", "{:.1f}"),
+    ("final_soc", "final SOC", "{:.4f}"),
+)
+
+
+def summary_table(summaries: list[dict], ev: bool = False) -> str:
+    """A fixed-width text table of run summaries (printed and written as summary.txt)."""
+    cols = list(SUMMARY_COLUMNS) + (list(EV_COLUMNS) if ev else [])
+    cells = [[h for _, h, _ in cols]]
+    for s in summaries:
+        row = []
+        for key, _, fmt in cols:
+            v = s.get(key, math.nan)
+            row.append(fmt.format(v) if not (isinstance(v, float) and math.isnan(v)) else "-")
+        cells.append(row)
+    widths = [max(len(r[i]) for r in cells) for i in range(len(cols))]
+    lines = ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def plot_runs(records: list[RunRecord], path: str | Path, title: str = "", ev: bool = False) -> Path:
+    """Temperature and actuator over time, runs overlaid (like the thesis's figures)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for rec in records:
+        t = rec.column("time_s")
+        axes[0].plot(t, rec.column("module_temp_c"), label=rec.label, lw=1.2)
+        actuator = rec.column("tempering_power_w") if ev else rec.column("fan_velocity_mps")
+        axes[1].step(t, actuator, where="post", label=rec.label, lw=1.0)
+    if records:
+        axes[0].axhline(records[0].temp_limit_c, color="r", ls="--", lw=0.8, label="limit")
+        axes[0].axhline(records[0].temp_ref_c, color="g", ls=":", lw=0.8, label="reference")
+    axes[0].set_ylabel("module temperature [°C]")
+    axes[1].set_ylabel("tempering power [W]" if ev else "fan air velocity [m/s]")
+    axes[1].set_xlabel("time [s]")
+    axes[0].legend(fontsize=8, loc="best")
+    axes[0].grid(alpha=0.3)
+    axes[1].grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

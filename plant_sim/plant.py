@@ -1,0 +1,167 @@
+"""The plant a rig runs: thermal model + electrical model + the drive cycle's battery load.
+
+This is what the real-time plant process (the thesis's DS1006) steps at its fixed
+rate and what the MIL runner steps in one process.  One interface for both
+platforms:
+
+    plant.step(dt_s, fan_velocity_mps=..., tempering_power_w=...)
+    plant.measurement() -> PlantMeasurement   (what the plant's sensors report)
+    plant.trip_profile  -> TripProfile        (the trip's 1 Hz load, for a perfect preview)
+
+PHEV: the powertrain turns the drive cycle into the cell-current profile once, at
+the initial temperature (1 Hz, zero-order hold within each second, so the 10 ms
+rig and the 1 s MIL apply the same charge); the Joule heat uses the cell
+resistance at the live SOC and module temperature.  EV: the traction power
+profile drives the RAV4 EV pack model (eq. 3.33 adds the tempering power).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .config import PlantConfig
+from .drive_cycles import DriveCycle
+from .electrical import CellElectricalModel
+from .ev import EvPlant, ev_traction_power_w
+from .params import RAV4_EV_THERMAL
+from .thermal import AutonomieThermalModel, ModuleThermalModel
+from .vehicle import Powertrain
+
+
+@dataclass(frozen=True)
+class PlantMeasurement:
+    """The plant's sensor values at one instant (sent in PLANT_MEASUREMENTS)."""
+
+    time_s: float
+    module_temp_c: float
+    inlet_temp_c: float
+    current_a: float
+    soc: float
+    fan_velocity_mps: float = 0.0       # applied (after the actuator limit)
+    tempering_power_w: float = 0.0
+
+
+@dataclass(frozen=True)
+class TripProfile:
+    """The trip's 1 Hz load: what a perfect trip prediction would hand the ECU."""
+
+    time_s: np.ndarray
+    current_a: np.ndarray
+    traction_power_w: np.ndarray
+    speed_mps: np.ndarray
+    grade_rad: np.ndarray
+
+    def to_csv(self, path) -> None:
+        data = np.column_stack([self.time_s, self.current_a, self.traction_power_w])
+        np.savetxt(path, data, delimiter=",", header="time_s,current_a,traction_power_w",
+                   comments="", fmt="%.6g")
+
+
+def _zoh_index(time_s: float, n: int) -> int:
+    """Index of the 1 Hz sample that holds at ``time_s`` (-1 once the trip is over)."""
+    k = int(math.floor(time_s + 1e-9))
+    return k if k < n else -1
+
+
+class PhevPlant:
+    """Prius Plug-in module (high-fidelity or Autonomie thermal model) on a drive cycle."""
+
+    def __init__(self, cfg: PlantConfig, cycle: DriveCycle, powertrain: Powertrain | None = None):
+        self.cfg = cfg
+        self.cycle = cycle
+        self.thermal = ModuleThermalModel() if cfg.model == "high_fidelity" else AutonomieThermalModel()
+        self.powertrain = powertrain or Powertrain()
+        self.cell: CellElectricalModel = self.powertrain.cell
+        self.load = self.powertrain.current_profile(cycle, cfg.initial_soc, cfg.initial_temp_c)
+        self._current = self.load.current_a.tolist()
+        self._q_as = 3600.0 * self.cell.capacity_ah
+        self.trip_profile = TripProfile(self.load.time_s, self.load.current_a, self.load.power_w,
+                                        cycle.speed_mps, cycle.grade_rad)
+        self.time_s = 0.0
+        self.temp_c = cfg.initial_temp_c
+        self.soc = cfg.initial_soc
+        self.fan_velocity_mps = 0.0
+        self.joule_energy_j = 0.0
+        self.transferred_energy_j = 0.0
+
+    @property
+    def duration_s(self) -> float:
+        return float(len(self._current))
+
+    def current_at(self, time_s: float) -> float:
+        k = _zoh_index(time_s, len(self._current))
+        return self._current[k] if k >= 0 else 0.0
+
+    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0) -> None:
+        """Advance ``dt_s`` with the fan command held; the actuator clips it to [0, fan_max]."""
+        v = min(max(float(fan_velocity_mps), 0.0), self.cfg.fan_max_mps)
+        if not math.isfinite(v):
+            raise ValueError(f"fan velocity command {fan_velocity_mps!r} is not finite")
+        self.fan_velocity_mps = v
+        i = self.current_at(self.time_s)
+        soc = min(max(self.soc, 0.0), 1.0)
+        r = self.cell.resistance_ohm(soc, self.temp_c, i) * self.cfg.resistance_factor
+        tin = self.cfg.cabin_temp_c
+        flows = self.thermal.heat_flows(self.temp_c, i, tin, v, r)
+        self.temp_c = self.thermal.step(self.temp_c, dt_s, i, tin, v, r)
+        self.soc -= i * dt_s / self._q_as
+        self.joule_energy_j += flows.joule_w * dt_s
+        self.transferred_energy_j += flows.transferred_w * dt_s
+        self.time_s += dt_s
+
+    def measurement(self) -> PlantMeasurement:
+        return PlantMeasurement(self.time_s, self.temp_c, self.cfg.cabin_temp_c,
+                                self.current_at(self.time_s), self.soc, self.fan_velocity_mps)
+
+
+class EvPlantAdapter:
+    """RAV4 EV pack on a drive cycle, with the PhevPlant interface (tempering power as input)."""
+
+    def __init__(self, cfg: PlantConfig, cycle: DriveCycle):
+        self.cfg = cfg
+        self.cycle = cycle
+        thermal = replace(RAV4_EV_THERMAL, tempering_power_max_w=cfg.tempering_max_w)
+        self.ev = EvPlant(cfg.initial_temp_c, cfg.initial_soc, cfg.tempering_mode, thermal=thermal)
+        self._traction = ev_traction_power_w(cycle).tolist()
+        p = np.asarray(self._traction)
+        self.trip_profile = TripProfile(cycle.time_s, np.array([self.ev.current_a(x, cfg.initial_soc) for x in p]),
+                                        p, cycle.speed_mps, cycle.grade_rad)
+        self.time_s = 0.0
+        self.tempering_power_w = 0.0
+        self._last_current = 0.0
+
+    @property
+    def temp_c(self) -> float:
+        return self.ev.temp_c
+
+    @property
+    def soc(self) -> float:
+        return self.ev.soc
+
+    @property
+    def duration_s(self) -> float:
+        return float(len(self._traction))
+
+    def traction_at(self, time_s: float) -> float:
+        k = _zoh_index(time_s, len(self._traction))
+        return self._traction[k] if k >= 0 else 0.0
+
+    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0) -> None:
+        p = min(max(float(tempering_power_w), 0.0), self.cfg.tempering_max_w)   # actuator limit
+        self.tempering_power_w = p
+        res = self.ev.step(dt_s, p, self.traction_at(self.time_s))
+        self._last_current = res.current_a
+        self.time_s += dt_s
+
+    def measurement(self) -> PlantMeasurement:
+        return PlantMeasurement(self.time_s, self.ev.temp_c, self.cfg.ambient_temp_c, self._last_current,
+                                self.ev.soc, 0.0, self.tempering_power_w)
+
+
+def build_plant(cfg: PlantConfig, cycle: DriveCycle):
+    """The plant of a scenario's ``plant:`` section on its drive cycle."""
+    if cfg.model == "ev":
+        return EvPlantAdapter(cfg, cycle)
+    return PhevPlant(cfg, cycle)
