@@ -1,7 +1,6 @@
 """Drive cycles against the EPA's published figures and the route profile."""
 import hashlib
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
