@@ -29,6 +29,11 @@ is not public — this is a simple, deterministic stand-in, documented here and 
   request below U_oc^2/4R, so eq. 3.25 always has a solution; SOC never leaves its window.
 * Unmet power (demand beyond engine + battery) is recorded, not hidden.
 
+``energy_management`` picks the schedule: "cd_then_cs" (above, default), "charge_depleting"
+(CD throughout: at soc_min the battery is cut and the engine carries the car) or
+"charge_sustaining" (CS from the start, holding the initial SOC as the target, like the car's
+HV mode; soc_cs_band and the hard window still apply).
+
 Time discretisation: sample k's power is held over [t_k, t_k + 1 s) (zero-order hold); SOC[k]
 is the state at t_k.  The loop is scalar Python (SOC feeds back through OCV/R and the mode
 latches); the road load is numpy.  A 10.8 h route (39k steps) takes ~0.2 s.
@@ -47,6 +52,7 @@ from .params import (PRIUS_PHV_EFFICIENCY, PRIUS_PHV_PACK, PRIUS_PHV_STRATEGY, P
                      BatteryPackParams, DrivetrainEfficiency, PhevStrategyParams, VehicleParams)
 
 MODE_KEY_OFF, MODE_CD, MODE_CS = -1, 0, 1
+ENERGY_MANAGEMENT = ("cd_then_cs", "charge_depleting", "charge_sustaining")
 
 
 # ------------------------------------------------------------------------ road load
@@ -137,7 +143,11 @@ class Powertrain:
                  efficiency: DrivetrainEfficiency = PRIUS_PHV_EFFICIENCY,
                  pack: BatteryPackParams = PRIUS_PHV_PACK,
                  strategy: PhevStrategyParams = PRIUS_PHV_STRATEGY,
-                 cell: CellElectricalModel | None = None):
+                 cell: CellElectricalModel | None = None,
+                 energy_management: str = "cd_then_cs"):
+        if energy_management not in ENERGY_MANAGEMENT:
+            raise ValueError(f"energy_management must be one of {ENERGY_MANAGEMENT}, got {energy_management!r}")
+        self.energy_management = energy_management
         self.vehicle = vehicle
         self.efficiency = efficiency
         self.pack = pack
@@ -178,8 +188,15 @@ class Powertrain:
         vmin, vmax = pk.cell_voltage_min_v, pk.cell_voltage_max_v
         eta_t, eta_r = eff.traction, eff.regen
         soc_min, soc_max = st.soc_min, st.soc_max
-        soc_lo_trigger = st.soc_cs_target - st.soc_cs_band
-        soc_release = st.soc_cs_target - 0.5 * st.soc_cs_band
+        soc_target = st.soc_cs_target
+        cd_floor = st.soc_cd_floor
+        if self.energy_management == "charge_depleting":
+            cd_floor = -1.0                                  # never leave CD
+        elif self.energy_management == "charge_sustaining":
+            cd_floor = 2.0                                   # CS from the first second
+            soc_target = min(max(float(initial_soc), st.soc_min + st.soc_cs_band), st.soc_max)
+        soc_lo_trigger = soc_target - st.soc_cs_band
+        soc_release = soc_target - 0.5 * st.soc_cs_band
         k_soc = st.soc_gain * st.power_scale_w
         p_on, eng_max = st.engine_on_power_w, st.engine_max_power_w
 
@@ -192,7 +209,7 @@ class Powertrain:
         out_mode = np.zeros(n, dtype=np.int8)
 
         soc = float(initial_soc)
-        mode = MODE_CD if soc > st.soc_cd_floor else MODE_CS
+        mode = MODE_CD if soc > cd_floor else MODE_CS
         forced = False
         sqrt = math.sqrt
         tables = None
@@ -211,7 +228,7 @@ class Powertrain:
             if ko_list[k]:
                 out_mode[k] = MODE_KEY_OFF
                 continue
-            if mode == MODE_CD and soc <= st.soc_cd_floor:
+            if mode == MODE_CD and soc <= cd_floor:
                 mode = MODE_CS
             if mode == MODE_CS:
                 if soc < soc_lo_trigger:
@@ -251,7 +268,7 @@ class Powertrain:
             else:
                 engine_on = mode == MODE_CS and (forced or pw > p_on)
                 if engine_on:
-                    eng = pw + k_soc * (st.soc_cs_target - soc)
+                    eng = pw + k_soc * (soc_target - soc)
                     eng = 0.0 if eng < 0.0 else (eng_max if eng > eng_max else eng)
                     w_bat = pw - eng
                     p_bat = w_bat / eta_t if w_bat >= 0.0 else w_bat * eta_r

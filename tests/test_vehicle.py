@@ -224,3 +224,22 @@ def test_parameters_are_public_values_with_sources():
         assert tag and source, name
     with pytest.raises(dataclasses.FrozenInstanceError):
         PRIUS_PHV_VEHICLE.mass_kg = 1.0  # type: ignore[misc]
+
+
+def test_energy_management_choices():
+    cyc = DriveCycle.load("4xus06")
+    st = PRIUS_PHV_STRATEGY
+    cd = Powertrain(energy_management="charge_depleting").current_profile(cyc, 0.85, 25.0)
+    assert np.all(cd.mode == MODE_CD)
+    assert cd.soc.min() >= st.soc_min - 1e-12 and cd.final_soc < st.soc_cs_target - st.soc_cs_band
+    _check_bookkeeping(cd)
+    # charge-sustaining holds the SOC it starts with (the car's HV mode)
+    cs = Powertrain(energy_management="charge_sustaining").current_profile(cyc, 0.6, 25.0)
+    assert np.all(cs.mode == MODE_CS)
+    assert cs.soc.min() >= 0.6 - st.soc_cs_band - 0.01 and abs(cs.final_soc - 0.6) < 0.05
+    _check_bookkeeping(cs)
+    _check_electrics(cs, 25.0)
+    default = Powertrain().current_profile(cyc, 0.85, 25.0)
+    assert (default.mode == MODE_CS).any() and (default.mode == MODE_CD).any()
+    with pytest.raises(ValueError, match="energy_management must be one of"):
+        Powertrain(energy_management="hybrid")
