@@ -223,6 +223,7 @@ _SRC_PRIUS = {
     "traction": ("[E]", "inverter x motor x gear estimate"),
     "regen": ("[E]", "estimate"),
     "n_series": ("[S]/[D]", "Nikkei xTECH 2017: 56 cells, 4 x 14, 207.2 V (series from 3.70 V/cell)"),
+    "n_parallel": ("[S]/[D]", "Nikkei xTECH 2017: 56 cells give 207.2 V, so all in series (1p)"),
     "cell_capacity_ah": ("[?]/[D]", "21.5 Ah common rating; 4.4 kWh/207.2 V = 21.2 Ah"),
     "nominal_voltage_v": ("[S]", "Nikkei xTECH 2017"),
     "energy_kwh": ("[S]", "Toyota launch release (government-fleet.com)"),
