@@ -30,5 +30,8 @@ class PlantConfig:
                                     doc="cell resistance multiplier (2.0 = end of life by the power-fade criterion)")
 
     def check(self) -> None:
+        if self.model != "ev" and not 0.2 <= self.initial_soc <= 0.9:
+            raise ValueError(f"initial_soc = {self.initial_soc} is out of range for the Prius Plug-in "
+                             f"(allowed: 0.2 .. 0.9, the powertrain's SOC window)")
         if self.safe_fan_mps > self.fan_max_mps:
             raise ValueError(f"safe_fan_mps = {self.safe_fan_mps} exceeds fan_max_mps = {self.fan_max_mps}")

@@ -72,7 +72,7 @@ class PhevPlant:
         self.cfg = cfg
         self.cycle = cycle
         self.thermal = ModuleThermalModel() if cfg.model == "high_fidelity" else AutonomieThermalModel()
-        self.powertrain = powertrain or Powertrain()
+        self.powertrain = powertrain or Powertrain(energy_management=cfg.energy_management)
         self.cell: CellElectricalModel = self.powertrain.cell
         self.load = self.powertrain.current_profile(cycle, cfg.initial_soc, cfg.initial_temp_c)
         self._current = self.load.current_a.tolist()

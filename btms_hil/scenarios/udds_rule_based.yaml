@@ -1,0 +1,7 @@
+# UDDS with the Prius's rule-based fan (on at 35 degC, off at 33 degC; Zolot et al., thesis 3.1.2)
+name: udds_rule_based
+platform: phev
+cycle: udds
+plant: {model: high_fidelity, cabin_temp_c: 25.0, initial_temp_c: 25.0, initial_soc: 0.85}
+controller: {type: rule_based, v_max_mps: 24.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: 10.0}
