@@ -1,0 +1,463 @@
+"""The real-time plant process of the rig (the thesis's DS1006, section 5.2.2).
+
+    python -m plant_sim.node SCENARIO --out DIR
+
+:class:`PlantNode` integrates the plant at a fixed step against ABSOLUTE deadlines
+(deadline_k = t0 + k * step_s / realtime_factor; it sleeps to the next deadline, so
+late wake-ups never accumulate into drift), applies the latest valid ECU_FAN_COMMAND,
+and sends its frames at their DBC cycle times in plant time.  Per step it records the
+wake-up lateness (jitter) and whether the step's work finished after the next
+deadline (an overrun); the plant never skips a step, an overrun is caught up later.
+
+Command supervision (dbc.MessageMonitor, frames checked on the Notifier thread):
+a command with a bad CRC, a counter that skips or stalls, or an out-of-range value
+is rejected and counted and never changes the applied fan.  Before the first valid
+command and whenever the last one is ``command_timeout_cycles`` (3) command cycles
+old, the plant applies the safe command -- full cooling, ``PlantConfig.safe_fan_mps``
+(EV: heater off in heating mode, full tempering power in cooling mode) -- and says so
+in PLANT_STATUS (SafeFanActive, CmdTimeoutActive).
+
+Step k at plant time t_k = k * step_s: wait for its deadline; choose the command;
+send the frames due at t_k (they carry the state at t_k and the actuator applied over
+[t_k, t_k + step)); record a CSV row every PLANT_MEASUREMENTS cycle; integrate one
+step.  At the end of the cycle (or duration_s) it records the final state and sends
+nothing more.  Frame order within a period: MEASUREMENTS, BATTERY, trip frames, DIAG,
+then STATUS last, so an ECU that triggers on PLANT_STATUS already has the period's
+measurements.
+
+Time base: ``clock`` must be the clock of the bus timestamps (time.time: SocketCAN
+stamps received frames with CLOCK_REALTIME, python-can's virtual bus with time.time),
+because command ages are bus-timestamp differences.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from btms_schema import ConfigError, from_mapping, load_yaml, spec
+from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
+from dbc.bus import EXIT_NO_BUS, BusConfig, BusUnavailable, open_bus
+
+from .config import PlantConfig
+from .drive_cycles import DriveCycle, DriveCycleError
+from .plant import build_plant
+
+COMMAND = "ECU_FAN_COMMAND"
+#: frames the plant sends, in the order they go out within one period (STATUS last)
+SEND_ORDER = ("PLANT_MEASUREMENTS", "PLANT_BATTERY", "TRIP_PREVIEW", "TRIP_HORIZON", "PLANT_DIAG",
+              "PLANT_STATUS")
+ROW_MESSAGE = "PLANT_MEASUREMENTS"          # one CSV row per cycle of this frame
+HORIZON_SPACING_M = 100.0                   # electronic-horizon profile point spacing
+HORIZON_POINTS = 10                         # points ahead the TRIP_HORIZON frames cycle through
+_COUNT_MAX = 65535
+
+CSV_COLUMNS = (
+    "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
+    "tempering_power_w", "cmd_fan_velocity_mps", "cmd_tempering_power_w", "cmd_step", "cmd_mode",
+    "safe_fan_active", "cmd_timeout_active", "cmd_reject_count", "overruns", "lateness_max_ms",
+    "actuation_delay_s", "wall_s",
+)
+
+
+@dataclass(frozen=True)
+class PlantNodeScenario:
+    """The plant's view of a scenario file: the keys of btms_hil.scenario.Scenario, with the
+    plant's sections validated here and the ECU's (controller, control_model) only typed."""
+
+    name: str = spec("scenario")
+    platform: str = spec("phev", choices=("phev", "ev"))
+    cycle: str = spec("udds")
+    duration_s: float = spec(0.0, range=(0.0, 1e6))
+    plant: PlantConfig = spec(default_factory=PlantConfig)
+    controller: dict = spec(default_factory=lambda: {"type": "rule_based"})
+    rig: BusConfig = spec(default_factory=BusConfig)
+    control_model: str = spec("")
+    base_dir: str = field(default=".", init=False, compare=False)   # the file's folder, not a key
+
+    def check(self) -> None:
+        if (self.platform == "ev") != (self.plant.model == "ev"):
+            raise ValueError(f"platform {self.platform} does not match plant.model {self.plant.model} "
+                             f"(platform ev needs plant.model: ev, phev needs a PHEV model)")
+
+    @property
+    def command_cycle_s(self) -> float:
+        """Period of ECU_FAN_COMMAND: the controller's sample time (controller.sample_s),
+        else the DBC's GenMsgCycleTime.  The plant's command timeout is 3 of these."""
+        value = self.controller.get("sample_s", cycle_time_s(COMMAND))
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 600:
+            raise ConfigError(f"controller.sample_s = {value!r} is out of range (allowed: (0, 600] s)")
+        return float(value)
+
+
+def load_plant_scenario(path: str | Path) -> PlantNodeScenario:
+    path = Path(path)
+    scn = from_mapping(PlantNodeScenario, load_yaml(path), str(path))
+    object.__setattr__(scn, "base_dir", str(path.resolve().parent))
+    try:
+        scn.command_cycle_s                                # noqa: B018 - validates controller.sample_s
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return scn
+
+
+def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
+    """The scenario's drive cycle, truncated to duration_s (as the MIL runner does)."""
+    path = Path(scn.cycle)
+    if path.suffix == ".csv" and not path.is_absolute():
+        path = Path(scn.base_dir) / path
+    try:
+        cycle = DriveCycle.load(str(path) if path.suffix == ".csv" else scn.cycle)
+    except DriveCycleError as exc:
+        raise ConfigError(f"cycle: {exc}") from None
+    if scn.duration_s and scn.duration_s < cycle.duration_s:
+        keep = cycle.time_s <= scn.duration_s
+        cycle = cycle._replace(name=f"{cycle.name}[0:{scn.duration_s:g}s]", time_s=cycle.time_s[keep],
+                               speed_mps=cycle.speed_mps[keep], grade_rad=cycle.grade_rad[keep],
+                               key_off=cycle.key_off[keep])
+    return cycle
+
+
+# ------------------------------------------------------------------------- records
+
+class _CsvRows:
+    """CSV rows flushed one by one (an interrupted run keeps what it recorded)."""
+
+    def __init__(self, path: Path, columns):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = path.open("w", newline="")
+        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
+        self._w.writeheader()
+        self._fh.flush()
+
+    def write(self, row: dict) -> None:
+        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
+                          for k, v in row.items()})
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def _pct_ms(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q) * 1e3) if a.size else math.nan
+
+
+@dataclass
+class PlantStats:
+    """What one run of the plant loop measured (also written as plant_summary.json)."""
+
+    steps: int = 0
+    plant_time_s: float = 0.0
+    wall_s: float = 0.0
+    realtime_factor: float = 1.0
+    step_s: float = 0.01
+    overruns: int = 0
+    lateness_p50_ms: float = math.nan
+    lateness_p99_ms: float = math.nan
+    lateness_max_ms: float = math.nan
+    safe_fan_steps: int = 0
+    first_command_time_s: float = math.nan
+    commands_applied: int = 0
+    actuation_delay_p50_s: float = math.nan
+    actuation_delay_max_s: float = math.nan
+    cmd_accepted: int = 0
+    cmd_rejects: dict = field(default_factory=dict)
+    frames_sent: dict = field(default_factory=dict)
+    send_errors: int = 0
+    finished: bool = False          # reached the end of the cycle (False: stopped early)
+
+
+# ---------------------------------------------------------------------------- node
+
+class PlantNode:
+    """The plant's real-time loop on an already-open bus.
+
+    ``plant`` is a ``build_plant`` object; ``clock`` returns seconds in the bus-timestamp
+    time base.  ``run(stop_event)`` returns :class:`PlantStats`; ``rows`` keeps the
+    recorded rows (also streamed to ``out_dir/plant.csv`` when given).
+    """
+
+    def __init__(self, bus: can.BusABC, plant, cfg: PlantConfig, *, platform: str = "phev",
+                 realtime_factor: float = 1.0, command_cycle_s: float | None = None,
+                 timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
+                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True):
+        if not (math.isfinite(realtime_factor) and realtime_factor > 0):
+            raise ValueError(f"realtime_factor = {realtime_factor!r}: must be finite and > 0")
+        self.bus, self.plant, self.cfg = bus, plant, cfg
+        self.platform = platform
+        self.rtf = float(realtime_factor)
+        self.db = load_database(db)
+        self.step_s = float(cfg.step_s)
+        self._step_us = round(self.step_s * 1e6)
+        self._cycles_us = {}
+        for name in SEND_ORDER:
+            cyc_us = round(cycle_time_s(name, self.db) * 1e6)
+            if cyc_us % self._step_us:
+                raise ConfigError(f"plant.step_s = {self.step_s:g} s must divide the {name} cycle "
+                                  f"time {cyc_us / 1e6:g} s (the plant sends frames on its steps); "
+                                  f"allowed e.g. 0.001, 0.005, 0.01, 0.02, 0.025, 0.05, 0.1")
+            self._cycles_us[name] = cyc_us
+        self.command_cycle_s = float(command_cycle_s or cycle_time_s(COMMAND, self.db))
+        ecu_cycles = {n: self.command_cycle_s for n in ("ECU_FAN_COMMAND", "ECU_STATUS", "ECU_DIAG")}
+        self.monitor = MessageMonitor("PLANT", self.db, realtime_factor=self.rtf, cycle_times_s=ecu_cycles,
+                                      timeout_cycles=timeout_cycles)
+        self.packer = Packer("PLANT", self.db)
+        end = plant.duration_s if not duration_s else min(plant.duration_s, duration_s)
+        self.n_steps = int(round(end / self.step_s))
+        self.clock, self.sleep = clock, sleep
+        self.out_dir = Path(out_dir) if out_dir else None
+        self.keep_rows = keep_rows
+        self.rows: list[dict] = []
+        self.stats = PlantStats(realtime_factor=self.rtf, step_s=self.step_s)
+        self._ranges = {}
+        self._trip_setup()
+
+    # -- safe command
+    def safe_command(self) -> tuple[float, float]:
+        """(fan m/s, tempering W) applied without a valid command: full cooling."""
+        if self.platform == "ev":
+            return 0.0, (self.cfg.tempering_max_w if self.cfg.tempering_mode == "cooling" else 0.0)
+        return self.cfg.safe_fan_mps, 0.0
+
+    # -- trip information (vehicle bus)
+    def _trip_setup(self) -> None:
+        tp = self.plant.trip_profile
+        self._trip_t = np.asarray(tp.time_s, dtype=float)
+        self._trip_v = np.asarray(tp.speed_mps, dtype=float)
+        self._trip_grade_pct = 100.0 * np.tan(np.asarray(tp.grade_rad, dtype=float))
+        v = self._trip_v
+        self._odo = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(self._trip_t))))
+        self._power = np.asarray(tp.traction_power_w, dtype=float)
+        n_pts = int(self._odo[-1] // HORIZON_SPACING_M) + 1
+        pos = HORIZON_SPACING_M * np.arange(n_pts)
+        first = np.minimum(np.searchsorted(self._odo, pos, side="left"), len(self._odo) - 1)
+        self._hz_pos, self._hz_v, self._hz_g = pos, self._trip_v[first], self._trip_grade_pct[first]
+        self._hz_i = 0
+
+    def _clamp(self, msg: str, sig: str, value: float) -> float:
+        """Sensor-style saturation at the signal's DBC range (a frame can always be packed)."""
+        key = (msg, sig)
+        if key not in self._ranges:
+            self._ranges[key] = signal_range(msg, sig, self.db)
+        lo, hi = self._ranges[key]
+        return lo if not value >= lo else hi if value > hi else value    # NaN -> lo
+
+    # -- frames
+    def _frame(self, name: str, t_s: float, meas, applied, flags, diag) -> dict:
+        c = self._clamp
+        if name == "PLANT_MEASUREMENTS":
+            return dict(ModuleTemp=c(name, "ModuleTemp", meas.module_temp_c),
+                        InletAirTemp=c(name, "InletAirTemp", meas.inlet_temp_c),
+                        CellCurrent=c(name, "CellCurrent", meas.current_a))
+        if name == "PLANT_BATTERY":
+            k = min(int(t_s + 1e-9), len(self._power) - 1)
+            power = self._power[k] + (applied[1] if self.platform == "ev" else 0.0)
+            return dict(SOC=c(name, "SOC", meas.soc), BatteryPower=c(name, "BatteryPower", power),
+                        TemperingPowerApplied=c(name, "TemperingPowerApplied", applied[1]))
+        if name == "TRIP_PREVIEW":
+            return dict(VehicleSpeed=c(name, "VehicleSpeed", float(np.interp(t_s, self._trip_t, self._trip_v))),
+                        RoadGrade=c(name, "RoadGrade", float(np.interp(t_s, self._trip_t, self._trip_grade_pct))),
+                        TripOdometer=c(name, "TripOdometer", float(np.interp(t_s, self._trip_t, self._odo))))
+        if name == "TRIP_HORIZON":
+            odo = float(np.interp(t_s, self._trip_t, self._odo))
+            j0 = int(np.searchsorted(self._hz_pos, odo, side="left"))
+            j = min(j0 + self._hz_i % HORIZON_POINTS, len(self._hz_pos) - 1)
+            self._hz_i += 1
+            return dict(HorizonPosition=c(name, "HorizonPosition", self._hz_pos[j]),
+                        HorizonSpeed=c(name, "HorizonSpeed", self._hz_v[j]),
+                        HorizonGrade=c(name, "HorizonGrade", self._hz_g[j]))
+        if name == "PLANT_DIAG":
+            return dict(CmdRejectCount=min(diag[0], _COUNT_MAX), PlantOverruns=min(diag[1], _COUNT_MAX),
+                        StepJitterMax=c(name, "StepJitterMax", diag[2]))
+        if name == "PLANT_STATUS":
+            return dict(PlantTime=c(name, "PlantTime", t_s),
+                        FanVelocityApplied=c(name, "FanVelocityApplied", applied[0]),
+                        SafeFanActive=int(flags[0]), CmdTimeoutActive=int(flags[1]))
+        raise AssertionError(name)
+
+    def _send(self, name: str, signals: dict) -> None:
+        frame = self.packer.pack(name, **signals)
+        try:
+            self.bus.send(frame.to_message())
+        except can.CanError:
+            self.stats.send_errors += 1        # e.g. ENOBUFS on a full SocketCAN queue
+            return
+        self.stats.frames_sent[name] = self.stats.frames_sent.get(name, 0) + 1
+
+    # -- loop
+    def run(self, stop_event: threading.Event | None = None) -> PlantStats:
+        stop = stop_event or threading.Event()
+        notifier = can.Notifier(self.bus, [self.monitor], timeout=0.05)
+        writer = _CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
+        try:
+            self._loop(stop, writer)
+        finally:
+            notifier.stop()
+            if writer:
+                writer.close()
+            self._finish()
+        return self.stats
+
+    def _loop(self, stop: threading.Event, writer) -> None:
+        plant, st, clock = self.plant, self.stats, self.clock
+        wall_step = self.step_s / self.rtf
+        lateness = self._lateness = np.full(self.n_steps + 1, np.nan)
+        delays = self._delays = []
+        cycles, step_us = self._cycles_us, self._step_us
+        row_cycle = cycles[ROW_MESSAGE]
+        safe = self.safe_command()
+        last_step = None
+        row_late = diag_late = 0.0
+        delay = math.nan
+        t0 = self._t0 = clock()
+        for k in range(self.n_steps + 1):
+            if stop.is_set():
+                return
+            deadline = t0 + k * wall_step
+            now = clock()
+            if now < deadline:
+                self.sleep(deadline - now)
+                now = clock()
+            late = max(now - deadline, 0.0)
+            lateness[k] = late
+            row_late, diag_late = max(row_late, late), max(diag_late, late)
+            t_us = k * step_us
+            t_s = t_us / 1e6
+            st.steps, st.plant_time_s = k, t_s
+
+            # the command for this step: latest valid, else the safe command
+            values = self.monitor.latest(COMMAND) if self.monitor.is_valid(COMMAND, now) else None
+            if values is None:
+                applied, cmd_step, mode, timed_out = safe, -1, -1, True
+                st.safe_fan_steps += 1
+            else:
+                applied = (min(max(values["FanVelocityCmd"], 0.0), self.cfg.fan_max_mps),
+                           min(max(values["TemperingPowerCmd"], 0.0), self.cfg.tempering_max_w))
+                cmd_step, mode, timed_out = int(values["ControlStep"]), int(values["ControllerMode"]), False
+                if cmd_step != last_step:
+                    # plant time from the command's sample to its first application
+                    k_cmd = cmd_step + 65536 * round((t_s / self.command_cycle_s - cmd_step) / 65536)
+                    delay = t_s - k_cmd * self.command_cycle_s
+                    delays.append(delay)
+                    st.commands_applied += 1
+                    if math.isnan(st.first_command_time_s):
+                        st.first_command_time_s = t_s
+                    last_step = cmd_step
+            meas = plant.measurement()
+            if k == self.n_steps:                 # end of the cycle: record, send nothing more
+                if writer or self.keep_rows:
+                    self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
+                st.finished = True
+                return
+
+            flags = (timed_out, timed_out)
+            diag = (self.monitor.reject_total(COMMAND), st.overruns, diag_late * 1e3)
+            for name in SEND_ORDER:
+                if t_us % cycles[name] == 0:
+                    self._send(name, self._frame(name, t_s, meas, applied, flags, diag))
+                    if name == "PLANT_DIAG":
+                        diag_late = 0.0
+            if t_us % row_cycle == 0:
+                self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
+                row_late = 0.0
+
+            plant.step(self.step_s, fan_velocity_mps=applied[0], tempering_power_w=applied[1])
+            if clock() > deadline + wall_step:
+                st.overruns += 1
+
+    def _row(self, writer, t_s, meas, applied, values, cmd_step, mode, timed_out, late_s, delay, now):
+        row = dict(time_s=t_s, module_temp_c=meas.module_temp_c, inlet_temp_c=meas.inlet_temp_c,
+                   current_a=meas.current_a, soc=meas.soc, fan_velocity_mps=applied[0],
+                   tempering_power_w=applied[1],
+                   cmd_fan_velocity_mps=values["FanVelocityCmd"] if values else math.nan,
+                   cmd_tempering_power_w=values["TemperingPowerCmd"] if values else math.nan,
+                   cmd_step=cmd_step, cmd_mode=mode, safe_fan_active=timed_out, cmd_timeout_active=timed_out,
+                   cmd_reject_count=self.monitor.reject_total(COMMAND), overruns=self.stats.overruns,
+                   lateness_max_ms=late_s * 1e3, actuation_delay_s=delay, wall_s=now - self._t0)
+        if self.keep_rows:
+            self.rows.append(row)
+        if writer:
+            writer.write(row)
+
+    def _finish(self) -> None:
+        st = self.stats
+        lat = getattr(self, "_lateness", np.zeros(0))
+        lat = lat[np.isfinite(lat)]
+        st.wall_s = self.clock() - getattr(self, "_t0", self.clock())
+        st.lateness_p50_ms, st.lateness_p99_ms = _pct_ms(lat, 50), _pct_ms(lat, 99)
+        st.lateness_max_ms = float(lat.max() * 1e3) if lat.size else math.nan
+        d = np.asarray(getattr(self, "_delays", []), dtype=float)
+        if d.size:
+            st.actuation_delay_p50_s, st.actuation_delay_max_s = float(np.median(d)), float(d.max())
+        st.cmd_accepted = self.monitor.accepted(COMMAND)
+        st.cmd_rejects = self.monitor.rejects(COMMAND)
+        if self.out_dir:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "plant_summary.json").write_text(json.dumps(st.__dict__, indent=1) + "\n")
+
+
+# ---------------------------------------------------------------------------- main
+
+def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, **kwargs) -> PlantNode:
+    """The scenario's plant on its cycle, ready to run on ``bus``."""
+    plant = build_plant(scn.plant, load_cycle(scn))
+    return PlantNode(bus, plant, scn.plant, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
+                     command_cycle_s=scn.command_cycle_s, timeout_cycles=scn.rig.command_timeout_cycles,
+                     duration_s=scn.duration_s, out_dir=out_dir, **kwargs)
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM end the loop cleanly (logs flushed, exit 0)."""
+    def handler(signum, _frame):
+        stop.set()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m plant_sim.node",
+                                 description="Real-time plant process of the BTMS HIL rig.")
+    ap.add_argument("scenario", help="scenario YAML file")
+    ap.add_argument("--out", default=".", help="folder for plant.csv and plant_summary.json")
+    args = ap.parse_args(argv)
+    try:
+        scn = load_plant_scenario(args.scenario)
+        stop = threading.Event()
+        install_stop_handlers(stop)
+        bus = open_bus(scn.rig)
+    except ConfigError as exc:
+        print(f"plant: {exc}", file=sys.stderr)
+        return 2
+    except BusUnavailable as exc:
+        print(f"plant: {exc}", file=sys.stderr)
+        return EXIT_NO_BUS
+    try:
+        node = build_node(scn, bus, out_dir=args.out, keep_rows=False)
+        print(f"plant: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
+              f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
+        st = node.run(stop)
+    except ConfigError as exc:
+        print(f"plant: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bus.shutdown()
+    print(f"plant: {'finished' if st.finished else 'stopped'} at t = {st.plant_time_s:g} s; overruns "
+          f"{st.overruns}, lateness p50/p99/max {st.lateness_p50_ms:.3f}/{st.lateness_p99_ms:.3f}/"
+          f"{st.lateness_max_ms:.3f} ms, command rejects {sum(st.cmd_rejects.values())}",
+          file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
