@@ -89,8 +89,9 @@ resolve_kernel_package() {
 fetch_kernel() {
     local pkg="$1" ver="$2" tmp deb kdir="$CACHE/kernel/$2"
     tmp="$(mktemp -d "$CACHE/download.XXXXXX")"
-    # apt-get download runs as _apt unless the folder is writable by it; keep the download in the cache.
+    # apt-get downloads as the _apt user where it may write the folder (else it warns).
     chmod 755 "$tmp"
+    chown _apt "$tmp" 2>/dev/null || true
     log "downloading $pkg"
     if ! (cd "$tmp" && apt-get download -qq "$pkg" >&2 2>/dev/null); then
         apt_update_once
@@ -165,6 +166,9 @@ build_initramfs() {
 
 main() {
     mkdir -p "$CACHE"
+    # One set-up at a time (a Makefile and a test fixture may start it together).
+    exec 9> "$CACHE/.lock"
+    flock 9
     rm -rf "$CACHE"/download.* "$CACHE"/initramfs.??????
     local stamp="$CACHE/ready" hash
     hash="$(inputs_hash)"
