@@ -69,6 +69,7 @@ FAST_SOLVERS = ("fast", "rti", "cgmres")
 
 # internal status codes (the SolverStatus values)
 _OK, _MAX_ITER, _FAILED = int(SolverStatus.OK), int(SolverStatus.MAX_ITER), int(SolverStatus.FAILED)
+_STATUS = {int(s): s for s in SolverStatus}
 
 # Armijo constants and line-search floor
 _SIGMA = 1e-4
@@ -76,9 +77,8 @@ _BETA = 0.5
 _ALPHA_MIN = 1e-12
 _EPS_BAR = 1e-3          # eps-active set width cap, relative to the box width
 # converged also when the Newton decrement theta (~ twice the remaining cost decrease) is
-# below J's rounding: no line search can then tell a better iterate from a worse one
+# below J's rounding, (10 + N) eps |J|: no line search can then tell better from worse
 _EPS = float(np.finfo(float).eps)
-_THETA_REL = 10.0 * _EPS
 _DEBUG = bool(os.environ.get("BTMS_FASTNMPC_DEBUG"))
 
 # series of phi(a) = (1 - e^-a)/a = sum_k (-a)^k/(k+1)!  used for a < 1 (no cancellation)
@@ -307,7 +307,8 @@ class _PyKernel:
             if step <= tol_u:
                 status = _OK
                 break
-            if theta <= _THETA_REL * (1.0 + abs(J)):
+            noise = (10.0 + p.n) * _EPS * (1.0 + abs(J))       # rounding of a sum of N stage costs
+            if theta <= noise:
                 # the remaining decrease is below J's rounding: a line search can no longer
                 # tell better from worse, and we are well inside Newton's quadratic region.
                 # Take the full projected step (a "polish") and stop.
@@ -339,12 +340,10 @@ class _PyKernel:
                 if math.isfinite(Jt) and Jt <= J - _SIGMA * pred:
                     accepted = True
                     break
-                if alpha == 1.0:
-                    pred1 = pred
                 alpha *= _BETA
-            if not accepted:
-                # no representable decrease left: optimal to machine precision, else a failure
-                status = _OK if pred1 <= 1e3 * _EPS * (1.0 + abs(J)) else _FAILED
+            if not accepted or not Jt < J:
+                # no decrease possible: optimal to rounding if theta is at J's noise, else a failure
+                status = _OK if theta <= 1e3 * noise else _FAILED
                 break
             du_taken = float(np.max(np.abs(ut - u)))
             u, uf, temps, J = ut, uft, tt, Jt
@@ -355,6 +354,30 @@ class _PyKernel:
                 status = _OK
                 break
         return u, temps, J, status, it
+
+    # -- entry point (same as the C kernel's) ----------------------------------------------
+    def run(self, mode, temp0, t_in, current, U, max_iter=0, kmax=0, w_d=0.0, zeta_dt=1.0):
+        """mode 0: converged Newton, 1: one iteration, 2: C/GMRES step (U = u, v, mu), 3: evaluate.
+        Returns (U, u_plan, temps, J, status, iterations, residual)."""
+        p = self.p
+        cur = pad_preview(current, p.n)
+        nan = np.full(p.n, np.nan)
+        if not (math.isfinite(temp0) and math.isfinite(t_in) and np.all(np.isfinite(cur))):
+            return U.copy(), nan, np.full(p.n + 1, np.nan), math.nan, _FAILED, 0, math.inf
+        heat = p.heat_coeff * cur * cur
+        if mode == 2:
+            Un, _, st, k, res = self.cgmres(temp0, t_in, heat, U, kmax, w_d, zeta_dt)
+            if st == _FAILED:
+                return U.copy(), nan, np.full(p.n + 1, np.nan), math.nan, _FAILED, k, math.inf
+            uplan = self._expand(np.clip(Un[:p.nc], p.lb, p.ub))
+            c, _, _ = conv_coeff(uplan, p.params, 0)
+            temps = self._simulate(temp0, t_in, heat.tolist(), c)
+            J = self._cost(temps, uplan)
+            return Un, uplan, temps, J, (_OK if math.isfinite(J) else _FAILED), k, res
+        u, temps, J, st, it = self.newton(temp0, t_in, heat, U, max_iter if mode != 3 else 0, mode == 1)
+        if mode == 3 and st != _FAILED:
+            st = _OK
+        return u, self._expand(u), temps, J, st, it, math.inf
 
     # -- C/GMRES -------------------------------------------------------------------------
     def cg_residual(self, temp0, t_in, heat_l, U, w_d):
@@ -391,7 +414,8 @@ class _PyKernel:
         F1, temps, uf = self.cg_residual(temp0, t_in, heat_l, Un, w_d)
         if not np.all(np.isfinite(F1)) or not np.all(np.isfinite(temps)):
             return U, None, _FAILED, k, math.inf
-        return Un, temps, _OK, k, float(np.max(np.abs(F1)))
+        # residual relative to the iterate's size (the C kernel returns the same)
+        return Un, temps, _OK, k, float(np.max(np.abs(F1))) / max(1.0, float(np.max(np.abs(Un))))
 
 
 def _regularise(H, scale):
@@ -506,15 +530,6 @@ class FastNmpc(Controller):
         return np.concatenate([self._plan[1:], self._plan[-1:]])
 
     # -- one horizon problem ----------------------------------------------------------------
-    def _inputs(self, temp0_c, inlet_temp_c, current_preview):
-        cur = pad_preview(current_preview, self.cfg.horizon)
-        ok = math.isfinite(temp0_c) and math.isfinite(inlet_temp_c) and bool(np.all(np.isfinite(cur)))
-        return cur, ok
-
-    def _failed(self, iters=0) -> NmpcSolution:
-        n = self.cfg.horizon
-        return NmpcSolution(np.full(n, np.nan), np.full(n + 1, np.nan), float("nan"), SolverStatus.FAILED, iters)
-
     def _guess(self, u_guess):
         nc = self.cfg.n_c
         if u_guess is None:
@@ -522,53 +537,52 @@ class FastNmpc(Controller):
         u0 = np.asarray(u_guess, dtype=float).ravel()[:nc]
         if u0.size < nc:
             u0 = expand_plan(u0, nc)
-        return np.clip(u0, self.cfg.v_min_mps, self.cfg.v_max_mps)
+        return u0                       # both kernels clip it to the box
 
-    def _newton(self, temp0_c, inlet_temp_c, cur, u0, one_iteration) -> NmpcSolution:
-        u, temps, J, status, it = self._kernel.newton(float(temp0_c), float(inlet_temp_c),
-                                                      self._prob.heat_coeff * cur * cur, u0,
-                                                      self.cfg.max_iter, one_iteration)
-        if status == _FAILED or not (math.isfinite(J) and np.all(np.isfinite(u))):
-            return self._failed(it)
-        return NmpcSolution(expand_plan(u, self.cfg.horizon), temps, J, SolverStatus(status), it)
+    def _run(self, mode, temp0_c, inlet_temp_c, current_preview, U):
+        """One kernel call -> (NmpcSolution, U after the call)."""
+        cur = np.asarray(current_preview, dtype=float).ravel()
+        if cur.size == 0:
+            pad_preview(cur, self.cfg.horizon)             # raises the shared, explicit error
+        U, uplan, temps, J, st, it, res = self._kernel.run(
+            mode, float(temp0_c), float(inlet_temp_c), cur, U, self.cfg.max_iter,
+            self.gmres_kmax, self.dummy_weight, self.zeta * self.cfg.sample_s)
+        # the kernels return FAILED for any non-finite input, iterate or cost
+        if st == _FAILED or not math.isfinite(J):
+            n = self.cfg.horizon
+            return NmpcSolution(np.full(n, np.nan), np.full(n + 1, np.nan), math.nan, SolverStatus.FAILED,
+                                it), None
+        if mode == 2:   # C/GMRES never "converges": OK only when the optimality residual is small
+            st = _OK if res <= self.cfg.tol else _MAX_ITER
+        return NmpcSolution(uplan, temps, J, _STATUS[st], it), U
 
     def _cg_init(self, u):
         """Dummy input and multiplier consistent with u: v on the circle, dF/dv = 0."""
         p = self._prob
         umid, r = 0.5 * (p.ub + p.lb), 0.5 * (p.ub - p.lb)
+        u = np.clip(u, p.lb, p.ub)
         v = np.sqrt(np.maximum(r * r - (u - umid) ** 2, (1e-3 * r) ** 2))
         return np.concatenate([u, v, self.dummy_weight / (2.0 * v)])
-
-    def _cgmres(self, temp0_c, inlet_temp_c, cur, state) -> tuple[NmpcSolution, np.ndarray | None]:
-        p, nc = self._prob, self.cfg.n_c
-        U, temps, status, k, res = self._kernel.cgmres(
-            float(temp0_c), float(inlet_temp_c), p.heat_coeff * cur * cur, state,
-            self.gmres_kmax, self.dummy_weight, self.zeta * self.cfg.sample_s)
-        if status == _FAILED or temps is None or not np.all(np.isfinite(U)):
-            return self._failed(k), None
-        u = np.clip(U[:nc], p.lb, p.ub)
-        uf = expand_plan(u, self.cfg.horizon)
-        # the plan that is applied is the clipped one: report its own prediction and cost
-        u_, temps, J, _, _ = self._kernel.newton(float(temp0_c), float(inlet_temp_c),
-                                                 p.heat_coeff * cur * cur, u, 0, False)
-        st = SolverStatus.OK if res <= self.cfg.tol * max(1.0, float(np.max(np.abs(U)))) else SolverStatus.MAX_ITER
-        return NmpcSolution(uf, temps, J, st, k), U
 
     def solve(self, temp0_c: float, inlet_temp_c: float, current_preview,
               u_guess: np.ndarray | None = None) -> NmpcSolution:
         """Solve the horizon problem once from ``u_guess`` (default: mid-range fan), no side
         effect on the warm start.  fast: to convergence; rti: one Newton iteration;
         cgmres: one continuation step from the dummy state consistent with ``u_guess``.
-        The wall time is left in ``self.last_turnaround_s``."""
+        Non-finite inputs give status FAILED.  The wall time is left in
+        ``self.last_turnaround_s``."""
         t0 = time.perf_counter()
-        cur, ok = self._inputs(temp0_c, inlet_temp_c, current_preview)
-        if not ok:
-            sol = self._failed()
-        elif self.cfg.solver == "cgmres":
-            sol, _ = self._cgmres(temp0_c, inlet_temp_c, cur, self._cg_init(self._guess(u_guess)))
+        u0 = self._guess(u_guess)
+        if self.cfg.solver == "cgmres":
+            sol, _ = self._run(2, temp0_c, inlet_temp_c, current_preview, self._cg_init(u0))
         else:
-            sol = self._newton(temp0_c, inlet_temp_c, cur, self._guess(u_guess), self.cfg.solver == "rti")
+            sol, _ = self._run(1 if self.cfg.solver == "rti" else 0, temp0_c, inlet_temp_c, current_preview, u0)
         self.last_turnaround_s = time.perf_counter() - t0
+        return sol
+
+    def evaluate(self, temp0_c: float, inlet_temp_c: float, current_preview, u_plan) -> NmpcSolution:
+        """Cost and prediction of a given plan (box-clipped), without optimising."""
+        sol, _ = self._run(3, temp0_c, inlet_temp_c, current_preview, self._guess(u_plan))
         return sol
 
     # -- controller step ------------------------------------------------------------------
@@ -589,23 +603,25 @@ class FastNmpc(Controller):
             self.last_turnaround_s = 0.0
             return Command(fan_velocity_mps=0.0, status=SolverStatus.INACTIVE)
         t0 = time.perf_counter()
-        cur, ok = self._inputs(temp0, meas.inlet_temp_c, preview.current_a)
-        sol = self._failed()
-        if ok:
-            guess = self.shifted_plan()
-            if cfg.solver == "fast" or guess is None:
-                # fast: always converged; rti/cgmres: converged initialisation at activation
-                sol = self._newton(temp0, meas.inlet_temp_c, cur,
-                                   self.default_guess() if guess is None else guess, False)
-                if cfg.solver == "cgmres" and sol.status != SolverStatus.FAILED:
-                    self._cg_state = self._cg_init(sol.u_plan[:cfg.n_c])
-            elif cfg.solver == "rti":
-                sol = self._newton(temp0, meas.inlet_temp_c, cur, guess, True)
-            else:
-                st = self._cg_state
-                shifted = np.concatenate([np.concatenate([s[1:], s[-1:]]) for s in np.split(st, 3)])
-                sol, U = self._cgmres(temp0, meas.inlet_temp_c, cur, shifted)
-                self._cg_state = U
+        guess = self.shifted_plan()
+        t_in, cur = meas.inlet_temp_c, preview.current_a
+        if cfg.solver == "fast" or guess is None:
+            # fast: always converged; rti/cgmres: converged initialisation at (re)activation
+            sol, _ = self._run(0, temp0, t_in, cur, self.default_guess() if guess is None else guess)
+            if cfg.solver == "cgmres" and sol.status != SolverStatus.FAILED:
+                self._cg_state = self._cg_init(sol.u_plan[:cfg.n_c])
+        elif cfg.solver == "rti":
+            sol, _ = self._run(1, temp0, t_in, cur, guess)
+        else:
+            st = self._cg_state
+            nc = cfg.n_c
+            shifted = np.empty_like(st)                  # shift u, v and mu by one sample
+            for k in range(3):
+                blk = st[k * nc:(k + 1) * nc]
+                shifted[k * nc:(k + 1) * nc - 1] = blk[1:]
+                shifted[(k + 1) * nc - 1] = blk[-1]
+            sol, U = self._run(2, temp0, t_in, cur, shifted)
+            self._cg_state = U
         turnaround = time.perf_counter() - t0
         self.last_turnaround_s = turnaround
         if sol.status != SolverStatus.FAILED:

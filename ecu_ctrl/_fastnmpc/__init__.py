@@ -32,7 +32,17 @@ class _Prob(ctypes.Structure):
     _fields_ = [("n", ctypes.c_int), ("nc", ctypes.c_int), ("adaptive", ctypes.c_int), ("pad_", ctypes.c_int)] + [
         (name, ctypes.c_double) for name in
         ("dt", "lam", "gam", "tref", "ad_a", "ad_b", "tmin", "tmax", "rho", "lb", "ub", "tol_u",
-         "a2", "alpha", "m")]
+         "a2", "alpha", "m", "hc")]
+
+
+_dp = ctypes.c_void_p
+
+
+class _Call(ctypes.Structure):
+    _fields_ = ([("prob", ctypes.POINTER(_Prob)), ("cur", _dp), ("u", _dp), ("uplan", _dp), ("T", _dp),
+                 ("work", _dp)]
+                + [(k, ctypes.c_double) for k in ("T0", "Tin", "w_d", "zeta_dt", "J", "res")]
+                + [(k, ctypes.c_int) for k in ("m", "mode", "max_iter", "kmax", "iters", "status")])
 
 
 def _compiler() -> str:
@@ -86,61 +96,56 @@ def load():
     global _lib
     if _lib is None:
         lib = ctypes.CDLL(str(build()))
-        dp, ip = ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)
-        dbl = ctypes.c_double
         lib.fn_work_size.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int]
         lib.fn_work_size.restype = ctypes.c_int
-        lib.fn_newton.argtypes = [ctypes.POINTER(_Prob), dbl, dbl, dp, dp, dp, ctypes.POINTER(dbl),
-                                  ctypes.c_int, ctypes.c_int, dp, ip]
-        lib.fn_newton.restype = ctypes.c_int
-        lib.fn_cgmres.argtypes = [ctypes.POINTER(_Prob), dbl, dbl, dp, dp, dp, ctypes.c_int, dbl, dbl,
-                                  dp, ip, ctypes.POINTER(dbl)]
-        lib.fn_cgmres.restype = ctypes.c_int
+        lib.fn_run.argtypes = [ctypes.POINTER(_Call)]
+        lib.fn_run.restype = ctypes.c_int
         _lib = lib
     return _lib
 
 
 class CKernel:
-    """ctypes front of fastnmpc.c with the same methods as fast_nmpc._PyKernel."""
+    """ctypes front of fastnmpc.c with the same ``run`` as fast_nmpc._PyKernel.
+
+    All buffers are allocated once; a call copies the preview and the initial guess in,
+    runs, and copies the results out (fresh arrays the caller may keep)."""
 
     name = "c"
 
-    def __init__(self, prob, kmax_cap: int = 64):
+    def __init__(self, prob, kmax: int = 64):
         self._lib = load()
         p = prob
         self._p = _Prob(n=p.n, nc=p.nc, adaptive=int(p.adaptive), pad_=0, dt=p.dt, lam=p.lam, gam=p.gam,
                         tref=p.temp_ref, ad_a=p.ad_a, ad_b=p.ad_b, tmin=p.temp_min, tmax=p.temp_max,
                         rho=p.rho, lb=p.lb, ub=p.ub, tol_u=p.tol_u, a2=p.params.a2, alpha=-p.params.a3,
-                        m=p.params.m)
-        self._pp = ctypes.byref(self._p)
+                        m=p.params.m, hc=p.heat_coeff)
         self.n, self.nc = p.n, p.nc
-        self._kmax_cap = kmax_cap
-        self._work = np.zeros(self._lib.fn_work_size(p.n, p.nc, kmax_cap))
-        self._wp = self._work.ctypes.data
-        self._J = ctypes.c_double()
-        self._it = ctypes.c_int()
-        self._res = ctypes.c_double()
+        self._cur = np.zeros(p.n)
+        self._u = np.zeros(3 * p.nc)
+        self._uplan = np.zeros(p.n)
+        self._T = np.zeros(p.n + 1)
+        self._call = _Call(prob=ctypes.pointer(self._p), cur=self._cur.ctypes.data, u=self._u.ctypes.data,
+                           uplan=self._uplan.ctypes.data, T=self._T.ctypes.data)
+        self._alloc(kmax)
+        self._callp = ctypes.byref(self._call)
 
-    def newton(self, temp0, t_in, heat, u0, max_iter, one_iteration):
-        heat = np.ascontiguousarray(heat, dtype=float)
-        u = np.array(u0, dtype=float)                    # own copy, solved in place
-        temps = np.empty(self.n + 1)
-        st = self._lib.fn_newton(self._pp, temp0, t_in, heat.ctypes.data, u.ctypes.data, temps.ctypes.data,
-                                 ctypes.byref(self._J), int(max_iter), int(bool(one_iteration)), self._wp,
-                                 ctypes.byref(self._it))
-        return u, temps, self._J.value, st, self._it.value
+    def _alloc(self, kmax):
+        self._kmax = kmax
+        self._work = np.zeros(self._lib.fn_work_size(self.n, self.nc, kmax))
+        self._call.work = self._work.ctypes.data
 
-    def cgmres(self, temp0, t_in, heat, U, kmax, w_d, zeta_dt):
-        if kmax > self._kmax_cap:
-            self._kmax_cap = kmax
-            self._work = np.zeros(self._lib.fn_work_size(self.n, self.nc, kmax))
-            self._wp = self._work.ctypes.data
-        heat = np.ascontiguousarray(heat, dtype=float)
-        Un = np.array(U, dtype=float)
-        temps = np.empty(self.n + 1)
-        st = self._lib.fn_cgmres(self._pp, temp0, t_in, heat.ctypes.data, Un.ctypes.data, temps.ctypes.data,
-                                 int(kmax), float(w_d), float(zeta_dt), self._wp, ctypes.byref(self._it),
-                                 ctypes.byref(self._res))
-        if st != 0:
-            return U, None, st, self._it.value, float("inf")
-        return Un, temps, st, self._it.value, self._res.value
+    def run(self, mode, temp0, t_in, current, U, max_iter=0, kmax=0, w_d=0.0, zeta_dt=1.0):
+        """mode 0: converged Newton, 1: one iteration, 2: C/GMRES step (U = u, v, mu), 3: evaluate.
+        Returns (U, u_plan, temps, J, status, iterations, residual)."""
+        if kmax > self._kmax:
+            self._alloc(kmax)
+        m = min(current.size, self.n)
+        self._cur[:m] = current[:m]
+        k = U.size
+        self._u[:k] = U
+        c = self._call
+        c.T0, c.Tin, c.m, c.mode, c.max_iter = temp0, t_in, m, mode, max_iter
+        if mode == 2:
+            c.kmax, c.w_d, c.zeta_dt = kmax, w_d, zeta_dt
+        st = self._lib.fn_run(self._callp)
+        return (self._u[:k].copy(), self._uplan.copy(), self._T.copy(), c.J, st, c.iters, c.res)

@@ -14,7 +14,22 @@ typedef struct {
     int n, nc, adaptive, pad_;
     double dt, lam, gam, tref, ad_a, ad_b, tmin, tmax, rho, lb, ub, tol_u;
     double a2, alpha, m;   /* c(V) = a2 V^m phi(alpha/V), alpha = -A3 > 0 */
+    double hc;             /* N*A1: heat term hc * I^2 (K/s) */
 } fn_prob;
+
+/* one call: inputs, buffers and outputs (the ctypes side keeps one of these per kernel) */
+typedef struct {
+    const fn_prob *prob;
+    const double *cur;     /* m preview currents (A), the last one held */
+    double *u;             /* nc (modes 0,1,3) or 3 nc (mode 2: u, v, mu) in/out */
+    double *uplan;         /* n out: the plan, box-clipped and expanded */
+    double *T;             /* n+1 out: its temperature prediction */
+    double *work;          /* fn_work_size() doubles */
+    double T0, Tin, w_d, zeta_dt;
+    double J, res;         /* out: plan cost; C/GMRES residual max|F|/max(1,max|U|) after the step */
+    int m, mode, max_iter, kmax;   /* mode 0 converged, 1 one iteration, 2 C/GMRES step, 3 evaluate */
+    int iters, status;     /* out */
+} fn_call;
 
 enum { FN_OK = 0, FN_MAX_ITER = 2, FN_FAILED = 4 };
 
@@ -43,10 +58,13 @@ static inline double horner(const double *c, int deg, double x)
 static inline void conv(const fn_prob *P, double v, int order, double *c, double *c1, double *c2)
 {
     double a = P->alpha / v, phi, dphi = 0.0, d2phi = 0.0;
+    /* truncation below 1e-18 relative: degree 9 for a < 0.06 (V > 0.08 m/s with the
+       thesis's A3), 13 for a < 0.3, 18 for a < 1; closed form beyond */
+    int deg = a < 0.06 ? 9 : (a < 0.3 ? 13 : NSER);
     if (a < 1.0) {
-        phi = horner(PHI, NSER, a);
-        if (order >= 1) dphi = horner(DPHI, NSER - 1, a);
-        if (order >= 2) d2phi = horner(D2PHI, NSER - 2, a);
+        phi = horner(PHI, deg, a);
+        if (order >= 1) dphi = horner(DPHI, deg - 1, a);
+        if (order >= 2) d2phi = horner(D2PHI, deg - 2, a);
     } else {
         double e = exp(-a);
         phi = (1.0 - e) / a;
@@ -95,19 +113,29 @@ static inline void expand(const fn_prob *P, const double *u, double *uf, double 
     }
 }
 
-/* c_j (order 0), T_0..T_N and J of a full-length plan (_simulate + _cost) */
-static double simulate(const fn_prob *P, double T0, double Tin, const double *heat, const double *uf,
-                       double *c, double *T)
+/* c_j (and c'_j, c''_j when order 2), T_0..T_N and J of a full-length plan (_simulate + _cost) */
+static double simulate2(const fn_prob *P, double T0, double Tin, const double *heat, const double *uf,
+                        int order, double *c, double *c1, double *c2, double *T)
 {
     double t = T0, J = 0.0, dummy;
     T[0] = T0;
     for (int j = 0; j < P->n; j++) {
-        conv(P, uf[j], 0, &c[j], &dummy, &dummy);
+        if (j > 0 && uf[j] == uf[j - 1]) {                   /* tail / runs at a bound */
+            c[j] = c[j - 1];
+            if (order) { c1[j] = c1[j - 1]; c2[j] = c2[j - 1]; }
+        } else if (order) conv(P, uf[j], 2, &c[j], &c1[j], &c2[j]);
+        else conv(P, uf[j], 0, &c[j], &dummy, &dummy);
         t = t + P->dt * (heat[j] - c[j] * (t - Tin));
         T[j + 1] = t;
         J += qfun(P, t, NULL, NULL) + P->gam * uf[j] * uf[j];
     }
     return J;
+}
+
+static double simulate(const fn_prob *P, double T0, double Tin, const double *heat, const double *uf,
+                       double *c, double *T)
+{
+    return simulate2(P, T0, Tin, heat, uf, 0, c, NULL, NULL, T);
 }
 
 static inline double regularise(double H, double scale)
@@ -165,7 +193,7 @@ static inline double clip(double x, double lb, double ub) { return x < lb ? lb :
 
 int fn_work_size(int n, int nc, int kmax)
 {
-    int nw = 16 * (n + 1) + 12 * nc + 16;
+    int nw = 22 * (n + 1) + 12 * nc + 16;   /* heat + Newton arrays (or the C/GMRES plan check) */
     int n3 = 3 * nc;
     int ncg = (kmax + 1) * n3 + (kmax + 1) * kmax + 4 * (kmax + 1) + 5 * n3 + 16;
     return nw + ncg;
@@ -192,7 +220,10 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
     double *gf = w; w += n + 1;
     double *uft = w; w += n + 1;
     double *ct = w; w += n + 1;
+    double *c1t = w; w += n + 1;
+    double *c2t = w; w += n + 1;
     double *Tt = w; w += n + 1;
+    double *Tc = w; w += n + 1;          /* current iterate's T (copied to T at the end) */
     double *g = w; w += nc;
     double *du = w; w += nc;
     double *h = w; w += nc;
@@ -205,17 +236,17 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
 
     for (int j = 0; j < nc; j++) u[j] = clip(u[j], lb, ub);
     expand(P, u, uf, 0.0);
-    double J = simulate(P, T0, Tin, heat, uf, c, T);
+    double J = simulate2(P, T0, Tin, heat, uf, max_iter > 0, c, c1, c2, Tc);
     *iters_out = 0;
     *J_out = J;
-    if (!isfinite(J)) return FN_FAILED;
+    if (!isfinite(J)) { memcpy(T, Tc, sizeof(double) * (n + 1)); return FN_FAILED; }
     int status = FN_MAX_ITER, it = 0;
     double eps_bar = 1e-3 * (ub - lb);
     while (it < max_iter) {
         it++;
         double q2N = 0.0, x = 0.0;
-        /* stage data and adjoint */
-        for (int j = 0; j < n; j++) conv(P, uf[j], 2, &c[j], &c1[j], &c2[j]);
+        /* stage data (c, c1, c2 of the current iterate are at hand) and adjoint */
+        double *T = Tc;
         for (int j = n; j >= 1; j--) {
             double q1, q2;
             qfun(P, T[j], &q1, &q2);
@@ -251,14 +282,14 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             ut[j] = u[j] + ds;
         }
         if (step <= tol_u) { status = FN_OK; break; }
-        if (theta <= 10.0 * DBL_EPSILON * (1.0 + fabs(J))) {
+        double noise = (10.0 + n) * DBL_EPSILON * (1.0 + fabs(J));   /* rounding of a sum of N costs */
+        if (theta <= noise) {
             /* below J's rounding: full projected step as a polish, then stop */
             expand(P, ut, uft, 0.0);
             double Jp = simulate(P, T0, Tin, heat, uft, ct, Tt);
             if (isfinite(Jp) && Jp <= J + 100.0 * DBL_EPSILON * (1.0 + fabs(J))) {
                 memcpy(u, ut, sizeof(double) * nc);
-                memcpy(uf, uft, sizeof(double) * n);
-                memcpy(T, Tt, sizeof(double) * (n + 1));
+                memcpy(Tc, Tt, sizeof(double) * (n + 1));
                 J = Jp;
             }
             status = FN_OK;
@@ -279,7 +310,7 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             d[j] = act[j] ? -g[j] / h[j] : du[j];
             if (!act[j]) slope += g[j] * d[j];
         }
-        double alpha = 1.0, Jt = 0.0, pred = 0.0, pred1 = 0.0;
+        double alpha = 1.0, Jt = 0.0, pred = 0.0;
         int accepted = 0;
         while (alpha >= 1e-12) {
             double pa = 0.0;
@@ -288,14 +319,14 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
                 if (act[j]) pa += g[j] * (u[j] - ut[j]);
             }
             expand(P, ut, uft, 0.0);
-            Jt = simulate(P, T0, Tin, heat, uft, ct, Tt);
+            Jt = simulate2(P, T0, Tin, heat, uft, !one_iteration, ct, c1t, c2t, Tt);
             pred = -alpha * slope + pa;
             if (isfinite(Jt) && Jt <= J - 1e-4 * pred) { accepted = 1; break; }
-            if (alpha == 1.0) pred1 = pred;
             alpha *= 0.5;
         }
-        if (!accepted) {
-            status = pred1 <= 1e3 * DBL_EPSILON * (1.0 + fabs(J)) ? FN_OK : FN_FAILED;
+        if (!accepted || !(Jt < J)) {
+            /* no decrease possible: optimal to rounding if theta is at J's noise, else a failure */
+            status = theta <= 1e3 * noise ? FN_OK : FN_FAILED;
             break;
         }
         double taken = 0.0;
@@ -304,12 +335,17 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             if (s > taken) taken = s;
             u[j] = ut[j];
         }
-        memcpy(uf, uft, sizeof(double) * n);
-        memcpy(T, Tt, sizeof(double) * (n + 1));
+        double *tmp;                                    /* the trial becomes the iterate */
+        tmp = uf; uf = uft; uft = tmp;
+        tmp = c; c = ct; ct = tmp;
+        tmp = c1; c1 = c1t; c1t = tmp;
+        tmp = c2; c2 = c2t; c2t = tmp;
+        tmp = Tc; Tc = Tt; Tt = tmp;
         J = Jt;
         if (one_iteration) { status = taken <= tol_u ? FN_OK : FN_MAX_ITER; break; }
         if (alpha == 1.0 && taken <= tol_u) { status = FN_OK; break; }
     }
+    memcpy(T, Tc, sizeof(double) * (n + 1));
     *iters_out = it;
     *J_out = J;
     return status;
@@ -327,7 +363,8 @@ static void cg_residual(const fn_prob *P, double T0, double Tin, const double *h
     double t = T0;
     T[0] = T0;
     for (int j = 0; j < n; j++) {
-        conv(P, uf[j], 1, &c[j], &c1[j], &dummy);
+        if (j > 0 && uf[j] == uf[j - 1]) { c[j] = c[j - 1]; c1[j] = c1[j - 1]; }
+        else conv(P, uf[j], 1, &c[j], &c1[j], &dummy);
         t = t + P->dt * (heat[j] - c[j] * (t - Tin));
         T[j + 1] = t;
     }
@@ -430,14 +467,49 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
     }
     for (int i = 0; i < n3; i++) Ut[i] = U[i] + xv[i];
     cg_residual(P, T0, Tin, heat, Ut, w_d, F1, T, ws);
-    double res = 0.0;
+    double res = 0.0, un = 1.0;
     for (int i = 0; i < n3; i++) {
         if (!isfinite(F1[i]) || !isfinite(Ut[i])) { *k_out = kd; return FN_FAILED; }
         if (fabs(F1[i]) > res) res = fabs(F1[i]);
+        if (fabs(Ut[i]) > un) un = fabs(Ut[i]);
     }
+    res /= un;                       /* max|F| relative to max(1, max|U|) */
     for (int i = 0; i <= n; i++) if (!isfinite(T[i])) { *k_out = kd; return FN_FAILED; }
     memcpy(U, Ut, sizeof(double) * n3);
     *k_out = kd;
     *res_out = res;
     return FN_OK;
+}
+
+/* entry point: heat from the held preview, dispatch, plan expansion */
+int fn_run(fn_call *C)
+{
+    const fn_prob *P = C->prob;
+    int n = P->n, nc = P->nc, ok = isfinite(C->T0) && isfinite(C->Tin) && C->m >= 1;
+    double *heat = C->work, *w = C->work + (n + 1);
+    C->iters = 0;
+    C->J = NAN;
+    C->res = INFINITY;
+    for (int j = 0; j < n && ok; j++) {
+        double i = C->cur[j < C->m ? j : C->m - 1];
+        heat[j] = P->hc * i * i;
+        if (!isfinite(heat[j])) ok = 0;
+    }
+    if (!ok) return C->status = FN_FAILED;
+    int st;
+    if (C->mode == 2) {
+        st = fn_cgmres(P, C->T0, C->Tin, heat, C->u, C->T, C->kmax, C->w_d, C->zeta_dt, w, &C->iters, &C->res);
+        if (st == FN_FAILED) return C->status = st;
+        /* the applied plan is the box-clipped one: report its own prediction and cost */
+        for (int j = 0; j < n; j++) C->uplan[j] = clip(C->u[j < nc ? j : nc - 1], P->lb, P->ub);
+        C->J = simulate(P, C->T0, C->Tin, heat, C->uplan, w, C->T);
+        if (!isfinite(C->J)) return C->status = FN_FAILED;
+    } else {
+        int mode = C->mode;
+        st = fn_newton(P, C->T0, C->Tin, heat, C->u, C->T, &C->J, mode == 3 ? 0 : C->max_iter, mode == 1, w,
+                       &C->iters);
+        if (mode == 3 && st != FN_FAILED) st = FN_OK;
+        for (int j = 0; j < n; j++) C->uplan[j] = C->u[j < nc ? j : nc - 1];
+    }
+    return C->status = st;
 }
