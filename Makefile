@@ -30,8 +30,10 @@ test-host: install
 vm-setup:
 	bash launch_scripts/vm/setup.sh
 
+## every vcan-marked test in one VM boot (python in the guest is ~20x slower: name the files)
+VCAN_TESTS := $(shell grep -l 'mark.vcan' tests/test_*.py 2>/dev/null)
 test-vcan: install
-	bash launch_scripts/run-vcan-tests
+	launch_scripts/vm/pytest-vcan --timeout 1800 -q -p no:cacheprovider $(VCAN_TESTS)
 
 bench: install
 	$(PY) benchmarks/bench_nmpc.py
