@@ -20,6 +20,7 @@ demo: install
 
 ## The whole suite: host tests, then the real-vcan0 tests (directly, or inside the VM).
 test: install
+	bash launch_scripts/test-deps.sh
 	$(PY) -m pytest -q -m "not vcan"
 	$(MAKE) --no-print-directory test-vcan
 	$(MAKE) --no-print-directory bench-quick
