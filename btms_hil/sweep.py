@@ -1,0 +1,119 @@
+"""Sweep: thesis Table 5.1 from our own MIL runs (algorithm, cycle, turnaround, horizon, w1, w2, V_max).
+
+Each row is a scenario variant run closed loop on the high-fidelity plant.  The
+turnaround is the thesis's definition - total solver time divided by the number of
+steps - plus our p99 and the outcome columns a BTMS engineer needs to read the row
+(peak temperature, time above 40 degC, fan effort).  ``--solver`` replaces the
+algorithm of every row (e.g. ``fast`` for the structure-exploiting solver); the
+thesis's rows used MATLAB's interior point, ours use IPOPT by default where it is
+affordable and state the solver in the table.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from .mil import run_mil
+from .progress import Progress
+from .scenario import Scenario, load_scenario
+
+#: (cycle, horizon_s, w1, w2, v_max) rows of thesis Table 5.1 (IP = interior point)
+TABLE_5_1 = [
+    ("calgary_vancouver", 200, 1000, 0, 24), ("calgary_vancouver", 400, 1000, 0, 24),
+    ("calgary_vancouver", 800, 1000, 0, 24),
+    ("4xus06", 10, 100, 0.1, 50), ("4xus06", 10, 1000, 0, 50), ("4xus06", 10, 10, 0, 50),
+    ("4xus06", 20, 10, 0, 50), ("4xus06", 30, 10, 0, 50), ("4xus06", 40, 10, 0, 50),
+    ("4xus06", 50, 10, 0, 50), ("4xus06", 400, 10, 0, 24), ("4xus06", 800, 10, 0, 50),
+    ("4xus06", 400, 100, 0, 50), ("4xus06", 400, 1000, 0, 50),
+    ("udds", 20, 10, 0, 24), ("udds", 200, 10, 0, 24), ("udds", 400, 10, 0, 24),
+    ("udds", 400, 1, 1, 24), ("udds", 400, 10, 1, 24), ("udds", 400, 10, 0.001, 24),
+    ("udds", 400, 10, 0.01, 24),
+]
+#: thesis turnaround (s) per row, for the side-by-side column
+THESIS_TURNAROUND_S = [0.0513, 0.06171, 0.07435, 0.08188, 0.06928, 0.08281, 0.12957, 0.08054, 0.07864,
+                       0.07866, 0.09428, 0.1407, 0.1259, 0.1053, 0.07622, 0.06649, 0.07318, 0.07085,
+                       0.06968, 0.07730, 0.07921]
+
+
+def table_rows(quick: bool = False):
+    rows = list(zip(TABLE_5_1, THESIS_TURNAROUND_S))
+    if quick:   # one row per cycle, short horizons: keeps CI's smoke run of the sweep short
+        rows = [rows[0], rows[5], rows[14]]
+    return rows
+
+
+def _ipopt_affordable(cycle: str, horizon: int) -> bool:
+    """IPOPT per step costs ~ms x N; keep a sweep under a few minutes per row."""
+    steps = {"udds": 1370, "4xus06": 2400, "calgary_vancouver": 39066}[cycle]
+    return steps * horizon <= 2400 * 50
+
+
+def run_sweep(base: Scenario, rows, solver: str | None, out_dir: Path, duration_s: float = 0.0,
+              progress: bool = True):
+    results = []
+    bar = Progress(len(rows), "sweep (Table 5.1)", enabled=progress)
+    for i, ((cycle, horizon, w1, w2, vmax), thesis_ta) in enumerate(rows):
+        algo = solver or ("ipopt" if _ipopt_affordable(cycle, horizon) else "fast")
+        ctrl = {"type": "nmpc", "solver": algo, "horizon": int(horizon), "lam": float(w1), "gam": float(w2),
+                "v_max_mps": float(vmax)}
+        scn = replace(base, name=f"{i + 1:02d}_{cycle}_N{horizon}_w{w1}_{w2}_V{vmax}_{algo}", cycle=cycle,
+                      controller=ctrl, duration_s=duration_s)
+        res = run_mil(scn, out_dir / scn.name, progress=False)
+        ta = res.record.column("turnaround_s")
+        s = res.summary
+        results.append({
+            "algorithm": algo, "cycle": cycle, "turnaround_mean_s": float(ta.mean()),
+            "turnaround_p99_s": s["turnaround_p99_ms"] / 1e3, "thesis_turnaround_s": thesis_ta,
+            "horizon_s": horizon, "w1": w1, "w2": w2, "v_max_mps": vmax, "peak_temp_c": s["peak_temp_c"],
+            "time_above_40_s": s["time_above_limit_s"], "fan_effort_m2ps": s["fan_effort_m2ps"],
+            "wall_s": res.wall_s,
+        })
+        bar.update()
+    bar.close()
+    return results
+
+
+def format_table(results) -> str:
+    head = ("Algorithm", "Drive cycle", "TA mean (s)", "TA p99 (s)", "thesis TA (s)", "N_p (s)", "w1", "w2",
+            "V_max", "peak T (C)", ">40C (s)", "intV^2")
+    lines = [head]
+    for r in results:
+        lines.append((r["algorithm"], r["cycle"], f"{r['turnaround_mean_s']:.6f}", f"{r['turnaround_p99_s']:.6f}",
+                      f"{r['thesis_turnaround_s']:.5f}", str(r["horizon_s"]), f"{r['w1']:g}", f"{r['w2']:g}",
+                      f"{r['v_max_mps']:g}", f"{r['peak_temp_c']:.2f}", f"{r['time_above_40_s']:.0f}",
+                      f"{r['fan_effort_m2ps']:.4g}"))
+    w = [max(len(l[i]) for l in lines) for i in range(len(head))]
+    out = ["  ".join(c.ljust(w[i]) for i, c in enumerate(l)) for l in lines]
+    out.insert(1, "  ".join("-" * x for x in w))
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="btms sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("--base", default="udds_nmpc", help="scenario whose plant and rig sections the rows use")
+    ap.add_argument("--solver", choices=("ipopt", "sqp", "fast", "rti", "cgmres"),
+                    help="use this solver for every row (default: ipopt where affordable, else fast)")
+    ap.add_argument("--quick", action="store_true", help="three rows, first 300 s of each cycle")
+    ap.add_argument("--out", default=None, help="output folder (default runs/<time>_sweep)")
+    args = ap.parse_args(argv)
+    base = load_scenario(args.base)
+    out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_sweep")
+    results = run_sweep(base, table_rows(args.quick), args.solver, out, duration_s=300.0 if args.quick else 0.0)
+    text = format_table(results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table_5_1.txt").write_text(text + "\n")
+    with (out / "table_5_1.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(results[0]))
+        w.writeheader()
+        w.writerows(results)
+    print(text)
+    print(f"\nwrote {out}/table_5_1.txt and .csv")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
