@@ -1,0 +1,323 @@
+"""One bus suite, two transports: python-can's ``virtual`` bus and SocketCAN ``vcan0``.
+
+python-can tests its interfaces with one back-to-back test case that every interface runs
+(``test/back2back_test.py``); this is the same pattern for the rig's contract.  Both buses
+of a test are opened through ``dbc.bus.open_bus`` (what the plant and ECU processes call),
+and every test runs unchanged on both transports, so the in-process path (virtual, host
+CI) and the two-process path (SocketCAN, the VM) cannot drift apart:
+
+* Packer -> bus -> MessageMonitor for every message of the DBC, both directions, with
+  counter wrap, CRC and values within half a DBC scale step;
+* the message timeout at 3 cycle times, measured against ``time.time()`` -- the nodes'
+  clock -- from the bus timestamp of the last frame (so the bus must stamp in that base);
+* corrupted frames sent over the bus are rejected by reason and never change the values;
+* a ``can.Notifier`` delivering to a MessageMonitor on its own thread;
+* received timestamps are monotonic, in order and in the sender's clock base.
+
+The ``socketcan`` case is marked ``vcan``: on a host without vcan it is not selected
+(``-m "not vcan"``); ``launch_scripts/vm/pytest-vcan tests/test_bus_suite.py`` runs it
+on a real vcan0 (inside the qemu guest here, where python is ~20x slower: time bounds
+below leave room for that and say so).  Measured numbers are printed (``-rP``).
+"""
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+from dbc import MessageMonitor, Packer, e2e_crc, load_database
+from dbc.bus import BusConfig, BusUnavailable, open_bus
+
+TRANSPORTS = [
+    pytest.param(("virtual", None), id="virtual"),
+    pytest.param(("socketcan", "vcan0"), id="socketcan-vcan0", marks=pytest.mark.vcan),
+]
+RECV_TIMEOUT_S = 2.0       # a frame that takes longer than this is lost (the guest is slow, not that slow)
+
+
+class BusPair:
+    """Two connections to one bus: ``plant`` and ``ecu`` side, as the two nodes have."""
+
+    def __init__(self, interface: str, channel: str):
+        self.interface, self.channel = interface, channel
+        cfg = BusConfig(interface=interface, channel=channel)
+        try:
+            self.plant = open_bus(cfg)
+            self.ecu = open_bus(cfg)
+        except BusUnavailable as exc:
+            pytest.fail(f"{exc}\n(the socketcan case needs a real vcan0: run it with "
+                        f"launch_scripts/vm/pytest-vcan tests/test_bus_suite.py)", pytrace=False)
+
+    def close(self) -> None:
+        for bus in (self.plant, self.ecu):
+            bus.shutdown()
+
+
+@pytest.fixture
+def buses(request):
+    interface, channel = request.param
+    # a private virtual channel per test; vcan0 is one shared medium (tests run one at a time)
+    pair = BusPair(interface, channel or f"bus-suite-{uuid.uuid4().hex[:12]}")
+    yield pair
+    pair.close()
+
+
+def recv_exactly(bus: can.BusABC, n: int) -> list[can.Message]:
+    out = []
+    while len(out) < n:
+        msg = bus.recv(RECV_TIMEOUT_S)
+        assert msg is not None, f"lost frames: got {len(out)} of {n} within {RECV_TIMEOUT_S} s each"
+        out.append(msg)
+    return out
+
+
+def sample_values(msg, k: int) -> dict:
+    """In-range physical values that differ per frame (choices cycle, numbers sweep the range)."""
+    values = {}
+    for i, s in enumerate(msg.signals):
+        if s.name.endswith(("_Counter", "_CRC")):
+            continue
+        if s.choices:
+            keys = sorted(s.choices)
+            values[s.name] = keys[(k + i) % len(keys)]
+        else:
+            frac = ((k * 7 + i * 3) % 20) / 19.0
+            values[s.name] = s.minimum + frac * (s.maximum - s.minimum)
+    return values
+
+
+def plant_status(packer: Packer, t_s: float, fan_mps: float = 10.0, **override) -> can.Message:
+    return packer.pack("PLANT_STATUS", PlantTime=t_s, FanVelocityApplied=fan_mps, SafeFanActive=0,
+                       CmdTimeoutActive=0, **override).to_message()
+
+
+@pytest.mark.parametrize("buses", TRANSPORTS, indirect=True)
+class TestBusContract:
+    def test_every_message_round_trips_with_counter_and_crc(self, buses):
+        """20 frames of each of the 9 messages, sent by its DBC sender and checked by its
+        receiver: all accepted in order (the counter wraps 15 -> 0), bytes unchanged, values
+        within half a scale step of what was packed."""
+        db = load_database()
+        sides = {"PLANT": (buses.plant, buses.ecu), "ECU": (buses.ecu, buses.plant)}
+        n = 20
+        for m in db.messages:
+            sender = m.senders[0]
+            (receiver,) = m.receivers                 # one receiver per message in this DBC
+            tx, rx = sides[sender]
+            packer, monitor = Packer(sender, db), MessageMonitor(receiver, db)
+            sent = []
+            for k in range(n):
+                values = sample_values(m, k)
+                frame = packer.pack(m.name, **values)
+                tx.send(frame.to_message())
+                sent.append((frame, values))
+            got = recv_exactly(rx, n)
+            for k, (msg, (frame, values)) in enumerate(zip(got, sent)):
+                assert (msg.arbitration_id, msg.is_extended_id, msg.dlc) == (m.frame_id, False, 8)
+                assert bytes(msg.data) == frame.data
+                decoded = monitor.update_from_message(msg)
+                assert decoded is not None, (m.name, k, monitor.last_reject)
+                assert decoded[f"{m.name}_Counter"] == k % 16
+                for name, value in values.items():
+                    scale = m.get_signal_by_name(name).scale
+                    assert abs(decoded[name] - value) <= scale / 2 + 1e-9, (m.name, name)
+            assert monitor.accepted(m.name) == n and monitor.reject_total() == 0
+
+    def test_plant_to_ecu_to_plant_round_trip(self, buses):
+        """The rig's exchange on one thread: PLANT_STATUS out, the ECU side checks it and answers
+        with ECU_FAN_COMMAND carrying the plant time's step, the plant side checks that.  The
+        measured round trip (send of the status to receipt of the command) is printed."""
+        p_pack, e_pack = Packer("PLANT"), Packer("ECU")
+        p_mon, e_mon = MessageMonitor("PLANT"), MessageMonitor("ECU")
+        rtts, latencies = [], []
+        n = 60
+        for k in range(n):
+            t0 = time.time()
+            buses.plant.send(plant_status(p_pack, k * 0.1, fan_mps=k * 0.5))
+            status = buses.ecu.recv(RECV_TIMEOUT_S)
+            assert status is not None
+            latencies.append(status.timestamp - t0)
+            values = e_mon.update_from_message(status)
+            assert values is not None and abs(values["PlantTime"] - k * 0.1) < 5e-4
+            buses.ecu.send(e_pack.pack("ECU_FAN_COMMAND", FanVelocityCmd=values["FanVelocityApplied"],
+                                       TemperingPowerCmd=0.0, ControllerMode="ALWAYS_ON",
+                                       ControlStep=k).to_message())
+            cmd = buses.plant.recv(RECV_TIMEOUT_S)
+            assert cmd is not None
+            rtts.append(time.time() - t0)
+            back = p_mon.update_from_message(cmd)
+            assert back is not None and back["ControlStep"] == k
+            assert abs(back["FanVelocityCmd"] - k * 0.5) <= 0.01
+        assert p_mon.accepted("ECU_FAN_COMMAND") == n and e_mon.accepted("PLANT_STATUS") == n
+        # bus timestamps share the sender's clock: never before the send started
+        assert min(latencies) >= -1e-3, f"receive stamp before the send: {min(latencies) * 1e3:.3f} ms"
+        q = statistics.quantiles(rtts, n=100, method="inclusive")
+        print(f"[{buses.interface}:{buses.channel}] round trip over {n}: p50 {statistics.median(rtts) * 1e3:.3f} ms, "
+              f"p99 {q[98] * 1e3:.3f} ms, max {max(rtts) * 1e3:.3f} ms; send->receive stamp p50 "
+              f"{statistics.median(latencies) * 1e3:.3f} ms")
+
+    def test_timeout_at_three_cycle_times_on_the_nodes_clock(self, buses):
+        """PLANT_STATUS at its DBC cycle (100 ms) at real-time factor 2 (50 ms): valid while it
+        comes, invalid once the last frame's bus timestamp is 3 cycles (150 ms) old judged by
+        time.time(), as the nodes judge it.  Observed by polling every 2 ms; the slack allowed
+        after 150 ms is 100 ms (polling plus the VM guest's scheduling)."""
+        rtf = 2.0
+        cycle_s = 0.1 / rtf
+        timeout_s = 3 * cycle_s
+        monitor = MessageMonitor("ECU", realtime_factor=rtf)
+        assert monitor.timeout_s("PLANT_STATUS") == pytest.approx(timeout_s)
+        packer = Packer("PLANT")
+        assert not monitor.is_valid("PLANT_STATUS", time.time())        # nothing received yet
+        next_send = time.time()
+        for k in range(8):
+            buses.plant.send(plant_status(packer, k * 0.1))
+            msg = buses.ecu.recv(RECV_TIMEOUT_S)
+            assert msg is not None and monitor.update_from_message(msg) is not None
+            assert monitor.is_valid("PLANT_STATUS", time.time()), "fresh frame not valid"
+            next_send += cycle_s
+            time.sleep(max(next_send - time.time(), 0.0))
+        last_ts = monitor.last_valid_timestamp("PLANT_STATUS")
+        assert abs(last_ts - time.time()) < 1.0, "bus timestamps are not in the time.time() base"
+        # a corrupted frame arriving now must not refresh the timeout
+        bad = plant_status(packer, 0.8)
+        bad.data = bytearray(bad.data)
+        bad.data[7] ^= 0x01
+        buses.plant.send(bad)
+        assert monitor.update_from_message(buses.ecu.recv(RECV_TIMEOUT_S)) is None
+        while monitor.is_valid("PLANT_STATUS", time.time()):
+            time.sleep(0.002)
+            assert time.time() - last_ts < 2.0, "message never timed out"
+        age = time.time() - last_ts
+        assert timeout_s <= age < timeout_s + 0.1, f"timed out at {age * 1e3:.1f} ms, expected {timeout_s * 1e3:.0f} ms"
+        # at the boundary itself, by the bus timestamp: 3 cycles minus 10 us valid, 3 cycles timed out
+        assert monitor.is_valid("PLANT_STATUS", last_ts + timeout_s - 1e-5)
+        assert not monitor.is_valid("PLANT_STATUS", last_ts + timeout_s)
+        print(f"[{buses.interface}:{buses.channel}] timeout observed {age * 1e3:.1f} ms after the last frame "
+              f"(3 cycles = {timeout_s * 1e3:.0f} ms)")
+
+    def test_corrupted_frames_over_the_bus_are_rejected_and_change_nothing(self, buses):
+        """Every kind of bad frame the contract names, sent over the bus between genuine ones."""
+        db = load_database()
+        status = db.get_message_by_name("PLANT_STATUS")
+        packer, monitor = Packer("PLANT"), MessageMonitor("ECU")
+
+        def good(counter, fan):
+            return packer.pack("PLANT_STATUS", counter=counter, PlantTime=1.0 + counter, FanVelocityApplied=fan,
+                               SafeFanActive=0, CmdTimeoutActive=0).to_message()
+
+        def with_data(msg, data, **kw):
+            return can.Message(arbitration_id=kw.get("arbitration_id", msg.arbitration_id), data=data,
+                               is_extended_id=kw.get("is_extended_id", False),
+                               is_remote_frame=kw.get("is_remote_frame", False),
+                               dlc=kw.get("dlc", len(data)))
+
+        first = good(0, 12.0)
+        flipped = bytearray(first.data)
+        flipped[1] ^= 0x04                       # a data bit, CRC left as it was
+        wrong_crc = bytearray(first.data)
+        wrong_crc[7] ^= 0xA5
+        raw = status.encode({"PlantTime": 3.0, "FanVelocityApplied": 200.0, "SafeFanActive": 0,
+                             "CmdTimeoutActive": 0, "PLANT_STATUS_Counter": 3, "PLANT_STATUS_CRC": 0},
+                            strict=False)
+        out_of_range = bytearray(raw)            # 200 m/s > the DBC's 150, with a valid CRC and counter
+        out_of_range[7] = e2e_crc(status.frame_id, out_of_range)
+        meas_id = db.get_message_by_name("PLANT_MEASUREMENTS").frame_id
+        cases = [
+            (first, None),
+            (with_data(first, wrong_crc), "crc"),
+            (with_data(first, flipped), "crc"),
+            (with_data(first, first.data, arbitration_id=meas_id), "crc"),     # copied to another ID
+            (first, "counter"),                                                # stalled (a replay)
+            (good(2, 30.0), "counter"),                                        # skipped 1; resyncs to 2
+            (with_data(first, first.data[:7]), "dlc"),
+            (with_data(first, out_of_range), "range"),                         # counter 3 in sequence
+            (with_data(first, first.data, is_extended_id=True), "unknown_id"),
+            (with_data(first, b"", is_remote_frame=True, dlc=8), "ignored"),
+            (good(4, 20.0), None),
+        ]
+        for msg, _ in cases:
+            buses.plant.send(msg)
+        got = recv_exactly(buses.ecu, len(cases))
+        kept = None
+        for k, (msg, (sent, reason)) in enumerate(zip(got, cases)):
+            assert (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame) == \
+                (sent.arbitration_id, sent.is_extended_id, sent.is_remote_frame), k
+            before_ignored = monitor.ignored_frames
+            values = monitor.update_from_message(msg)
+            if reason is None:
+                assert values is not None, (k, monitor.last_reject)
+                kept = values
+            else:
+                assert values is None, (k, reason)
+                if reason == "ignored":
+                    assert monitor.ignored_frames == before_ignored + 1
+                else:
+                    assert monitor.last_reject[1] == reason, (k, monitor.last_reject, reason)
+                assert monitor.latest("PLANT_STATUS") == kept, f"frame {k} ({reason}) changed the values"
+        assert monitor.rejects("PLANT_STATUS") == {"dlc": 1, "crc": 2, "counter": 2, "range": 1}
+        assert monitor.rejects("PLANT_MEASUREMENTS")["crc"] == 1
+        assert monitor.unknown_id_count == 1
+        assert monitor.latest("PLANT_STATUS")["FanVelocityApplied"] == pytest.approx(20.0)
+
+    def test_notifier_feeds_a_monitor_on_its_own_thread(self, buses):
+        """can.Notifier -> MessageMonitor (how both nodes receive): genuine frames of three
+        messages with one bad-CRC frame per message mixed in, read while the notifier thread
+        writes; all genuine ones accepted, the bad ones counted, the last values kept."""
+        packer = Packer("PLANT")
+        monitor = MessageMonitor("ECU")
+        seen = threading.Event()
+
+        status_id = load_database().get_message_by_name("PLANT_STATUS").frame_id
+
+        class LastFrame(can.Listener):          # the one PLANT_STATUS goes out last: all delivered
+            def on_message_received(self, msg):
+                if msg.arbitration_id == status_id:
+                    seen.set()
+
+        notifier = can.Notifier(buses.ecu, [monitor, LastFrame()], timeout=0.05)
+        try:
+            n = 30
+            for k in range(n):
+                buses.plant.send(packer.pack("PLANT_MEASUREMENTS", ModuleTemp=25.0 + k * 0.1, InletAirTemp=25.0,
+                                             CellCurrent=-10.0 + k).to_message())
+                buses.plant.send(packer.pack("PLANT_BATTERY", SOC=0.8 - k * 0.001, BatteryPower=1000.0 * k,
+                                             TemperingPowerApplied=0.0).to_message())
+                if k % 10 == 5:
+                    bad = packer.pack("PLANT_MEASUREMENTS", counter=0, ModuleTemp=99.0, InletAirTemp=99.0,
+                                      CellCurrent=0.0).to_message()
+                    bad.data = bytearray(bad.data)
+                    bad.data[7] ^= 0xFF
+                    buses.plant.send(bad)
+                monitor.latest("PLANT_MEASUREMENTS")        # reads while the notifier thread writes
+                assert monitor.reject_total() <= 3
+            buses.plant.send(plant_status(packer, 9.9))
+            assert seen.wait(10.0), "the notifier thread did not deliver the last frame"
+        finally:
+            notifier.stop()
+        assert monitor.accepted("PLANT_MEASUREMENTS") == n and monitor.accepted("PLANT_BATTERY") == n
+        assert monitor.rejects("PLANT_MEASUREMENTS")["crc"] == 3 and monitor.reject_total() == 3
+        assert monitor.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == pytest.approx(25.0 + (n - 1) * 0.1, abs=0.006)
+        assert monitor.latest("PLANT_BATTERY")["BatteryPower"] == pytest.approx(1000.0 * (n - 1))
+        assert monitor.accepted("PLANT_STATUS") == 1
+
+    def test_timestamps_monotonic_in_order_and_in_the_senders_clock(self, buses):
+        """200 frames back to back: received in send order (the counter proves it), stamps never
+        decrease and lie between the first send and the last receive on time.time()."""
+        packer, monitor = Packer("PLANT"), MessageMonitor("ECU")
+        n = 200
+        t_first = time.time()
+        for k in range(n):
+            buses.plant.send(plant_status(packer, k * 0.1))
+        got = recv_exactly(buses.ecu, n)
+        t_last = time.time()
+        stamps = [m.timestamp for m in got]
+        assert all(b >= a for a, b in zip(stamps, stamps[1:])), "bus timestamps went backwards"
+        assert t_first - 1e-3 <= stamps[0] and stamps[-1] <= t_last + 1e-3
+        assert all(monitor.update_from_message(m) is not None for m in got), monitor.last_reject
+        assert [round(m.data[0] | m.data[1] << 8) for m in got[:3]] == [0, 100, 200]   # PlantTime ms
+        assert monitor.latest("PLANT_STATUS")["PlantTime"] == pytest.approx((n - 1) * 0.1)
+        print(f"[{buses.interface}:{buses.channel}] {n} frames stamped over {(stamps[-1] - stamps[0]) * 1e3:.2f} ms")
