@@ -184,18 +184,39 @@ class EcuStats:
     wall_s: float = 0.0
 
 
-class _Receiver(can.Listener):
-    """Checks every plant frame (MessageMonitor) and queues each accepted PLANT_STATUS
-    with its bus timestamp: the ECU's sample trigger."""
+@dataclass(frozen=True)
+class _Trigger:
+    """The first accepted PLANT_STATUS of a controller sample, with a snapshot of the
+    period's other measurements taken when it arrived (so a late ECU still uses them)."""
 
-    def __init__(self, monitor: MessageMonitor, trigger_id: int):
-        self.monitor, self.trigger_id = monitor, trigger_id
+    k: int
+    stamp_s: float                      # bus timestamp of the PLANT_STATUS frame
+    plant_time_s: float
+    inputs: dict                        # message -> (values, bus timestamp) of the last valid frame
+
+
+class _Receiver(can.Listener):
+    """Checks every plant frame (MessageMonitor) and queues a _Trigger at the first accepted
+    PLANT_STATUS of each controller sample (PlantTime crossing k * sample_s)."""
+
+    def __init__(self, monitor: MessageMonitor, trigger_id: int, sample_s: float):
+        self.monitor, self.trigger_id, self.sample_s = monitor, trigger_id, sample_s
         self.triggers: queue.SimpleQueue = queue.SimpleQueue()
+        self._last_k: int | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         values = self.monitor.update_from_message(msg)
-        if values is not None and msg.arbitration_id == self.trigger_id:
-            self.triggers.put((msg.timestamp, values))
+        if values is None or msg.arbitration_id != self.trigger_id:
+            return
+        plant_time_s = float(values["PlantTime"])
+        k = int(math.floor(plant_time_s / self.sample_s + 1e-6))
+        if k == self._last_k:
+            return
+        self._last_k = k
+        mon = self.monitor
+        inputs = {name: (mon.latest(name), mon.last_valid_timestamp(name)) for name in REQUIRED if name != TRIGGER}
+        inputs[TRIGGER] = (values, msg.timestamp)
+        self.triggers.put(_Trigger(k, msg.timestamp, plant_time_s, inputs))
 
 
 class EcuNode:
@@ -220,7 +241,7 @@ class EcuNode:
         self.db = load_database(db)
         self.monitor = MessageMonitor("ECU", self.db, realtime_factor=self.rtf, timeout_cycles=timeout_cycles)
         self.packer = Packer("ECU", self.db)
-        self._receiver = _Receiver(self.monitor, self.db.get_message_by_name(TRIGGER).frame_id)
+        self._receiver = _Receiver(self.monitor, self.db.get_message_by_name(TRIGGER).frame_id, self.sample_s)
         self.clock = clock
         self.out_dir = Path(out_dir) if out_dir else None
         self.keep_rows = keep_rows
@@ -281,34 +302,38 @@ class EcuNode:
         triggers = self._receiver.triggers
         while not stop.is_set():
             try:
-                item = triggers.get(timeout=min(period, 0.05))
+                trig = triggers.get(timeout=min(period, 0.05))
             except queue.Empty:
-                item = None
-            while True:                            # late: act on the newest plant period only
+                trig = None
+            while True:                  # a whole sample late: act on the newest sample only
                 try:
-                    item = triggers.get_nowait()
+                    trig = triggers.get_nowait()
                 except queue.Empty:
                     break
-            now = self.clock()
-            if item is None:
-                if now - self._last_status_wall >= period:      # plant silent: keep reporting
-                    self._send_status(SolverStatus.INACTIVE, False, True, 0, 0.0, 0.0)
+            if trig is None:
+                now = self.clock()
+                if now - self._last_status_wall >= period and not self.monitor.is_valid(TRIGGER, now):
+                    self._send_status(SolverStatus.INACTIVE, False, True, 0, 0.0, 0.0)   # plant silent
                 continue
-            stamp, status = item
-            plant_time_s = float(status["PlantTime"])
-            k = int(math.floor(plant_time_s / self.sample_s + 1e-6))
-            if next_k is not None and k < next_k:
-                continue
-            if next_k is not None and k > next_k:
-                self.stats.overruns += k - next_k          # samples the ECU was too busy for
-            next_k = k + 1
-            self._step(k, plant_time_s, stamp, writer)
+            if next_k is not None and trig.k < next_k:
+                next_k = None                          # plant time went back: a new trip
+            if next_k is not None and trig.k > next_k:
+                self.stats.overruns += trig.k - next_k          # samples the ECU was too busy for
+            next_k = trig.k + 1
+            self._step(trig, writer)
 
-    def _step(self, k: int, plant_time_s: float, stamp: float, writer) -> None:
+    def _fresh(self, trig: _Trigger, now: float) -> bool:
+        """All inputs have a valid frame younger than their timeout (3 cycles) now."""
+        for name, (values, stamp) in trig.inputs.items():
+            if values is None or stamp is None or now - stamp >= self.monitor.timeout_s(name) - 1e-9:
+                return False
+        return True
+
+    def _step(self, trig: _Trigger, writer) -> None:
         st, mon = self.stats, self.monitor
+        k, plant_time_s, stamp = trig.k, trig.plant_time_s, trig.stamp_s
         st.steps += 1
-        now = self.clock()
-        valid = all(mon.is_valid(name, now) for name in REQUIRED)
+        valid = self._fresh(trig, self.clock())
         row = dict(step=k, plant_time_s=plant_time_s, meas_valid=valid)
         if not valid:
             st.meas_invalid_steps += 1
@@ -317,7 +342,7 @@ class EcuNode:
                        overruns=st.overruns, wall_s=self.clock() - self._t0)
             self._record(writer, row)
             return
-        m, b = mon.latest("PLANT_MEASUREMENTS"), mon.latest("PLANT_BATTERY")
+        m, b = trig.inputs["PLANT_MEASUREMENTS"][0], trig.inputs["PLANT_BATTERY"][0]
         meas = Measurement(plant_time_s, m["ModuleTemp"], m["InletAirTemp"], b["SOC"])
         w0 = time.perf_counter()
         preview = self._preview(self.controller, plant_time_s, m["CellCurrent"])

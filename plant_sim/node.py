@@ -414,7 +414,7 @@ def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, **kwargs) 
     plant = build_plant(scn.plant, load_cycle(scn))
     return PlantNode(bus, plant, scn.plant, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
                      command_cycle_s=scn.command_cycle_s, timeout_cycles=scn.rig.command_timeout_cycles,
-                     duration_s=scn.duration_s, out_dir=out_dir, **kwargs)
+                     out_dir=out_dir, **kwargs)    # the cycle is already truncated to duration_s
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
