@@ -140,9 +140,10 @@ EV_COLUMNS = (
 )
 
 
-def summary_table(summaries: list[dict], ev: bool = False) -> str:
-    """A fixed-width text table of run summaries (printed and written as summary.txt)."""
-    cols = list(SUMMARY_COLUMNS) + (list(EV_COLUMNS) if ev else [])
+def summary_table(summaries: list[dict], ev: bool = False, columns=None) -> str:
+    """A fixed-width text table of run summaries (printed and written as summary.txt).
+    ``columns``: (key, header, format) triples instead of SUMMARY_COLUMNS (e.g. the HIL report's)."""
+    cols = list(columns or SUMMARY_COLUMNS) + (list(EV_COLUMNS) if ev else [])
     cells = [[h for _, h, _ in cols]]
     for s in summaries:
         row = []
