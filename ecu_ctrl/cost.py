@@ -1,0 +1,69 @@
+"""Stage cost l(T_{j+1}, u_j) of the PHEV problem, shared by every controller's score.
+
+The NMPC backends minimise it over the horizon (nmpc_config docstring); DP minimises it
+over the whole trip; the MIL summaries and the tests sum it over a closed-loop run.
+Scoring every controller (rule-based, PID, NMPC, DP) with the same function is what
+makes "DP is a lower bound" a meaningful statement.
+
+    tracking  (eq. 4.26):      l = lam*(T - T_ref)^2 + gam*u^2 + rho*pen(T)
+    adaptive  (eqs. 4.27-4.28): l = (a + b*exp(T - T_ref))*T^2 + gam*u^2 + rho*pen(T)
+    pen(T) = max(0, T - T_max)^2 + max(0, T_min - T)^2     (soft state box X)
+
+Temperatures are in degC as in the thesis (eq. 4.27 squares T itself, so the unit
+matters there).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .nmpc_config import NmpcConfig
+
+
+def soft_penalty(temp_c, cfg: NmpcConfig):
+    """Quadratic violation of the soft state box X = [temp_min_c, temp_max_c] (K^2)."""
+    temp_c = np.asarray(temp_c, dtype=float)
+    return (np.maximum(0.0, temp_c - cfg.temp_max_c) ** 2
+            + np.maximum(0.0, cfg.temp_min_c - temp_c) ** 2)
+
+
+def stage_cost(temp_c, velocity_mps, cfg: NmpcConfig):
+    """l(T_{j+1}, u_j) (numpy, broadcasting).  ``temp_c`` is the temperature at the END
+    of the sample in which ``velocity_mps`` was applied."""
+    temp_c = np.asarray(temp_c, dtype=float)
+    velocity_mps = np.asarray(velocity_mps, dtype=float)
+    if cfg.cost == "tracking":
+        track = cfg.lam * (temp_c - cfg.temp_ref_c) ** 2
+    elif cfg.cost == "adaptive":
+        track = (cfg.adaptive_a + cfg.adaptive_b * np.exp(temp_c - cfg.temp_ref_c)) * temp_c ** 2
+    else:
+        raise ValueError(f"nmpc.cost = {cfg.cost!r} is out of range (allowed: tracking | adaptive)")
+    return track + cfg.gam * velocity_mps ** 2 + cfg.soft_bound_weight * soft_penalty(temp_c, cfg)
+
+
+def casadi_stage_cost(temp, velocity, cfg: NmpcConfig):
+    """The same l as a CasADi expression (fmax(0, x)^2 is C1, fine for IPOPT/SQP)."""
+    import casadi as ca
+
+    if cfg.cost == "tracking":
+        track = cfg.lam * (temp - cfg.temp_ref_c) ** 2
+    elif cfg.cost == "adaptive":
+        track = (cfg.adaptive_a + cfg.adaptive_b * ca.exp(temp - cfg.temp_ref_c)) * temp ** 2
+    else:
+        raise ValueError(f"nmpc.cost = {cfg.cost!r} is out of range (allowed: tracking | adaptive)")
+    pen = ca.fmax(0, temp - cfg.temp_max_c) ** 2 + ca.fmax(0, cfg.temp_min_c - temp) ** 2
+    return track + cfg.gam * velocity ** 2 + cfg.soft_bound_weight * pen
+
+
+def closed_loop_cost(temp_c_next_array, velocity_array, cfg: NmpcConfig) -> float:
+    """Sum of l(T_{k+1}, V_k) over a closed-loop run.
+
+    ``temp_c_next_array[k]`` is the module temperature at the end of controller sample k
+    and ``velocity_array[k]`` the fan velocity applied during it (0 when the fan is off),
+    so both arrays have one entry per controller sample.
+    """
+    t = np.asarray(temp_c_next_array, dtype=float).ravel()
+    v = np.asarray(velocity_array, dtype=float).ravel()
+    if t.shape != v.shape:
+        raise ValueError(f"closed_loop_cost: temp_c_next_array has {t.size} samples but "
+                         f"velocity_array has {v.size}; they must be equal (one per sample)")
+    return float(np.sum(stage_cost(t, v, cfg)))

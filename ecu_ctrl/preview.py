@@ -1,0 +1,238 @@
+"""Load preview for the ECU: what the trip prediction says the load will be.
+
+Two kinds of provider with one interface (``window`` and ``observe``):
+
+* ``PerfectPreview`` -- the trip's predicted cell-current (and, for the EV, traction
+  power) profile, known in advance.  This is the thesis's assumption (section 4.2.3:
+  "the load current prediction (up to N_P time steps ahead)").  The orchestration layer
+  hands the ECU a CSV of it (``from_csv``).
+* Realistic predictors that only know the past: ``PersistencePreview`` (the latest
+  measured value held over the horizon) and ``SmoothedPreview`` (an exponentially
+  weighted mean).  Running the same NMPC with both measures the value of prediction.
+
+What one preview sample means (the choice matters for the heat term):
+``Preview.current_a[i]`` is the RMS current over the controller sample
+[t + i*dt, t + (i+1)*dt), i.e. sqrt(mean(I^2)), not a point sample.  The control model
+only uses I^2 (Joule heat N*A1*I^2), so with the RMS value the Euler step receives
+exactly the sample's mean heat input; a point sample of a 1 Hz drive-cycle current at a
+coarse controller sample would alias.  The sign is therefore lost (RMS >= 0), which is
+harmless for the PHEV model.  ``Preview.traction_power_w[i]`` is the mean power over
+the sample (the EV model's input is power; its mean is the energy over the sample
+divided by dt).  The profile between its points is taken as piecewise linear and held
+constant outside its time range (before the start and after the end of the trip).
+"""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .controller import Preview
+
+
+def _validate_n_dt(n: int, sample_s: float) -> None:
+    if int(n) != n or n < 0:
+        raise ValueError(f"preview window n = {n!r} is out of range (allowed: integer >= 0)")
+    if not (math.isfinite(sample_s) and sample_s > 0):
+        raise ValueError(f"preview sample_s = {sample_s!r} is out of range (allowed: > 0 s)")
+
+
+class _PiecewiseLinear:
+    """A profile y(t), linear between points and held outside; exact interval means of
+    y and y^2 from a cumulative integral (vectorised)."""
+
+    def __init__(self, t: np.ndarray, y: np.ndarray):
+        self.t, self.y = t, y
+        dt = np.diff(t)
+        y0, y1 = y[:-1], y[1:]
+        self.c1 = np.concatenate([[0.0], np.cumsum(dt * (y0 + y1) / 2.0)])
+        self.c2 = np.concatenate([[0.0], np.cumsum(dt * (y0 * y0 + y0 * y1 + y1 * y1) / 3.0)])
+
+    def _cum(self, tq: np.ndarray, square: bool) -> np.ndarray:
+        t, y = self.t, self.y
+        c = self.c2 if square else self.c1
+        k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, t.size - 2)
+        yq = np.interp(tq, t, y)
+        tau = tq - t[k]
+        yk = y[k]
+        part = tau * ((yk * yk + yk * yq + yq * yq) / 3.0 if square else (yk + yq) / 2.0)
+        out = c[k] + part
+        # outside the profile the value is held: extend with the end value
+        before = tq < t[0]
+        after = tq > t[-1]
+        out = np.where(before, (tq - t[0]) * (y[0] ** 2 if square else y[0]), out)
+        out = np.where(after, c[-1] + (tq - t[-1]) * (y[-1] ** 2 if square else y[-1]), out)
+        return out
+
+    def interval_mean(self, edges: np.ndarray, square: bool) -> np.ndarray:
+        cum = self._cum(edges, square)
+        return np.diff(cum) / np.diff(edges)
+
+
+class PerfectPreview:
+    """The trip's predicted load profile (the thesis's perfect preview)."""
+
+    def __init__(self, profile_time_s, profile_current_a=None, profile_traction_power_w=None):
+        t = np.asarray(profile_time_s, dtype=float).ravel()
+        if t.size < 2:
+            raise ValueError(f"preview profile_time_s has {t.size} point(s); at least 2 are needed")
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError("preview profile_time_s must be finite and strictly increasing")
+        if profile_current_a is None and profile_traction_power_w is None:
+            raise ValueError("preview needs profile_current_a and/or profile_traction_power_w")
+        self.time_s = t
+        self._current = self._power = None
+        for name, arr in (("profile_current_a", profile_current_a),
+                          ("profile_traction_power_w", profile_traction_power_w)):
+            if arr is None:
+                continue
+            a = np.asarray(arr, dtype=float).ravel()
+            if a.shape != t.shape:
+                raise ValueError(f"preview {name} has {a.size} points but profile_time_s has {t.size}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"preview {name} contains non-finite values")
+            if name == "profile_current_a":
+                self._current = _PiecewiseLinear(t, a)
+            else:
+                self._power = _PiecewiseLinear(t, a)
+
+    @property
+    def start_time_s(self) -> float:
+        return float(self.time_s[0])
+
+    @property
+    def end_time_s(self) -> float:
+        return float(self.time_s[-1])
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> "PerfectPreview":
+        """Read a CSV with header ``time_s,current_a[,traction_power_w]`` (the EV may give
+        ``time_s,traction_power_w`` only)."""
+        path = Path(path)
+        with path.open(newline="") as fh:
+            reader = csv.reader(fh)
+            try:
+                header = [h.strip() for h in next(reader)]
+            except StopIteration:
+                raise ValueError(f"{path}: empty preview CSV (expected header time_s,current_a"
+                                 f"[,traction_power_w])") from None
+            rows = [r for r in reader if r and any(c.strip() for c in r)]
+        allowed = {"time_s", "current_a", "traction_power_w"}
+        unknown = set(header) - allowed
+        if unknown or "time_s" not in header or not ({"current_a", "traction_power_w"} & set(header)):
+            raise ValueError(f"{path}: preview CSV header {header} is invalid (allowed columns: "
+                             f"time_s,current_a[,traction_power_w])")
+        try:
+            data = np.array([[float(c) for c in r] for r in rows], dtype=float)
+        except ValueError as exc:
+            raise ValueError(f"{path}: non-numeric value in preview CSV ({exc})") from None
+        if data.ndim != 2 or data.shape[1] != len(header):
+            raise ValueError(f"{path}: every row needs {len(header)} values ({','.join(header)})")
+        col = {h: data[:, i] for i, h in enumerate(header)}
+        return cls(col["time_s"], col.get("current_a"), col.get("traction_power_w"))
+
+    def observe(self, time_s: float, current_a: float | None = None,
+                traction_power_w: float | None = None) -> None:
+        """Perfect preview does not learn from measurements (interface symmetry)."""
+
+    def window(self, time_s: float, n: int, sample_s: float) -> Preview:
+        """Preview of ``n`` controller samples of ``sample_s`` starting at ``time_s``."""
+        _validate_n_dt(n, sample_s)
+        if not math.isfinite(time_s):
+            raise ValueError(f"preview time_s = {time_s!r} must be finite")
+        edges = time_s + sample_s * np.arange(int(n) + 1)
+        cur = (np.sqrt(np.maximum(self._current.interval_mean(edges, square=True), 0.0))
+               if self._current is not None and n > 0 else np.zeros(0))
+        pw = (self._power.interval_mean(edges, square=False)
+              if self._power is not None and n > 0 else np.zeros(0))
+        return Preview(current_a=cur, traction_power_w=pw)
+
+
+class PersistencePreview:
+    """Realistic predictor: the latest measured load held over the whole horizon.
+
+    Before the first observation it predicts ``initial_current_a`` /
+    ``initial_traction_power_w`` (a parked car draws no current, hence 0 by default).
+    """
+
+    def __init__(self, initial_current_a: float = 0.0, initial_traction_power_w: float = 0.0):
+        self._current_a = abs(float(initial_current_a))
+        self._power_w = float(initial_traction_power_w)
+
+    def observe(self, time_s: float, current_a: float | None = None,
+                traction_power_w: float | None = None) -> None:
+        if current_a is not None and math.isfinite(current_a):
+            self._current_a = abs(float(current_a))
+        if traction_power_w is not None and math.isfinite(traction_power_w):
+            self._power_w = float(traction_power_w)
+
+    def window(self, time_s: float, n: int, sample_s: float) -> Preview:
+        _validate_n_dt(n, sample_s)
+        return Preview(current_a=np.full(int(n), self._current_a),
+                       traction_power_w=np.full(int(n), self._power_w))
+
+
+class SmoothedPreview:
+    """Realistic predictor: exponentially weighted mean of I^2 (and of power) with time
+    constant ``tau_s``, held over the horizon.  Tracks the trip's recent average heat
+    load rather than the instantaneous current, which on a stop-and-go cycle is the
+    better guess of the next minutes (it is what the persistence predictor lacks)."""
+
+    def __init__(self, tau_s: float = 120.0, initial_current_a: float = 0.0,
+                 initial_traction_power_w: float = 0.0):
+        if not (math.isfinite(tau_s) and tau_s > 0):
+            raise ValueError(f"SmoothedPreview tau_s = {tau_s!r} is out of range (allowed: > 0 s)")
+        self.tau_s = float(tau_s)
+        self._i2 = float(initial_current_a) ** 2
+        self._p = float(initial_traction_power_w)
+        self._t_i: float | None = None
+        self._t_p: float | None = None
+
+    def _alpha(self, last: float | None, time_s: float) -> float:
+        if last is None:
+            return 1.0
+        return 1.0 - math.exp(-max(time_s - last, 0.0) / self.tau_s)
+
+    def observe(self, time_s: float, current_a: float | None = None,
+                traction_power_w: float | None = None) -> None:
+        if current_a is not None and math.isfinite(current_a):
+            a = self._alpha(self._t_i, time_s)
+            self._i2 += a * (float(current_a) ** 2 - self._i2)
+            self._t_i = time_s
+        if traction_power_w is not None and math.isfinite(traction_power_w):
+            a = self._alpha(self._t_p, time_s)
+            self._p += a * (float(traction_power_w) - self._p)
+            self._t_p = time_s
+
+    def window(self, time_s: float, n: int, sample_s: float) -> Preview:
+        _validate_n_dt(n, sample_s)
+        return Preview(current_a=np.full(int(n), math.sqrt(self._i2)),
+                       traction_power_w=np.full(int(n), self._p))
+
+
+def make_preview(spec: dict | None, profile_csv: str | Path | None = None):
+    """Build a provider from a scenario's ``preview:`` mapping
+    ``{mode: perfect | persistence | smoothed, tau_s: ...}``."""
+    spec = dict(spec or {"mode": "perfect"})
+    mode = spec.pop("mode", "perfect")
+    if mode == "perfect":
+        if spec:
+            raise ValueError(f"preview (perfect): unknown key(s) {sorted(spec)} (allowed: mode)")
+        if profile_csv is None:
+            raise ValueError("preview mode 'perfect' needs the trip's profile CSV (time_s,current_a)")
+        return PerfectPreview.from_csv(profile_csv)
+    if mode == "persistence":
+        allowed = {"initial_current_a", "initial_traction_power_w"}
+        bad = set(spec) - allowed
+        if bad:
+            raise ValueError(f"preview (persistence): unknown key(s) {sorted(bad)} (allowed: {sorted(allowed)})")
+        return PersistencePreview(**spec)
+    if mode == "smoothed":
+        allowed = {"tau_s", "initial_current_a", "initial_traction_power_w"}
+        bad = set(spec) - allowed
+        if bad:
+            raise ValueError(f"preview (smoothed): unknown key(s) {sorted(bad)} (allowed: {sorted(allowed)})")
+        return SmoothedPreview(**spec)
+    raise ValueError(f"preview.mode = {mode!r} is out of range (allowed: perfect | persistence | smoothed)")
