@@ -1,0 +1,69 @@
+"""The README's main job: a short HIL demo on the embedded defaults, ending with its report.
+
+Plant and ECU run as two OS processes on SocketCAN ``vcan0`` (packaged scenario
+``demo``: the first 300 s of UDDS, NMPC with the fast solver, 10x real time).  Where
+this kernel has no vcan, the same two processes run inside the throw-away VM
+(``launch_scripts/vcan-vm``) and the report is written on the host afterwards; where
+neither is possible, both nodes run as threads on python-can's ``virtual`` bus and
+the first line says so.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "launch_scripts"
+
+
+def _run(cmd: list[str]) -> int:
+    return subprocess.call(cmd, cwd=ROOT)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="btms demo", description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "btms_hil" / "scenarios" / "demo.yaml"))
+    ap.add_argument("--out", default=str(ROOT / "runs" / "demo"))
+    ap.add_argument("--in-process", action="store_true", help="skip CAN: both nodes on python-can's virtual bus")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    py = sys.executable
+    hil = [py, "-m", "btms_hil.hil", args.scenario, "--out", str(out)]
+    if args.in_process:
+        mode = "in-process"
+    elif _run([str(SCRIPTS / "vm" / "host-has-vcan"), "--setup", "--quiet"]) == 0:
+        mode = "host"
+    else:
+        mode = "vm"
+    if mode == "host":
+        print("demo: plant and ECU as two processes on this host's SocketCAN vcan0", flush=True)
+        rc = _run([str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)])
+    elif mode == "vm":
+        print("demo: this kernel has no CAN; plant and ECU run as two processes on a real vcan0 inside "
+              "a throw-away qemu VM (launch_scripts/vcan-vm), the report is written here afterwards", flush=True)
+        rc = _run(["bash", str(SCRIPTS / "vm" / "setup.sh")])
+        if rc == 0:
+            env_cmd = ["env", "BTMS_HIL_SKIP_REPORT=1", str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)]
+            rc = _run([str(SCRIPTS / "vcan-vm"), "--timeout", "900", "--", *env_cmd])
+            if rc == 0:
+                rc = _run(hil + ["--report", "processes"])
+        else:
+            print("demo: the VM could not be set up; falling back to python-can's virtual bus", flush=True)
+            mode = "in-process"
+    if mode == "in-process":
+        print("demo: NOTE - no SocketCAN here: plant and ECU run as threads in ONE process on python-can's "
+              "virtual bus (not a real CAN interface)", flush=True)
+        rc = _run(hil + ["--in-process"])
+    report = out / "summary.txt"
+    if rc == 0 and report.exists():
+        print()
+        print(report.read_text())
+        print(f"demo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png)")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
