@@ -211,6 +211,8 @@ class DpController(Controller):
             n_steps = int(math.ceil((end - start_time_s) / cfg.sample_s - 1e-9))
         if n_steps < 1:
             raise ValueError(f"dp.n_steps = {n_steps!r} is out of range (allowed: >= 1)")
+        if not (isinstance(n_nodes, int) and n_nodes >= 3):
+            raise ValueError(f"dp_nodes = {n_nodes!r} is out of range (allowed: integer >= 3)")
         self.cfg, self.params = cfg, params
         self.sample_s = cfg.sample_s
         self.preview_samples = 0

@@ -18,8 +18,10 @@ exactly the sample's mean heat input; a point sample of a 1 Hz drive-cycle curre
 coarse controller sample would alias.  The sign is therefore lost (RMS >= 0), which is
 harmless for the PHEV model.  ``Preview.traction_power_w[i]`` is the mean power over
 the sample (the EV model's input is power; its mean is the energy over the sample
-divided by dt).  The profile between its points is taken as piecewise linear and held
-constant outside its time range (before the start and after the end of the trip).
+divided by dt).  Between its points the profile is held (zero-order hold, the plant's
+convention for its 1 Hz trip profile: the value at t_k holds on [t_k, t_{k+1})) or,
+with ``interpolation='linear'``, linear; outside its time range the end values are
+held (before the start and after the end of the trip).
 """
 from __future__ import annotations
 
@@ -39,25 +41,38 @@ def _validate_n_dt(n: int, sample_s: float) -> None:
         raise ValueError(f"preview sample_s = {sample_s!r} is out of range (allowed: > 0 s)")
 
 
-class _PiecewiseLinear:
-    """A profile y(t), linear between points and held outside; exact interval means of
-    y and y^2 from a cumulative integral (vectorised)."""
+INTERPOLATIONS = ("zoh", "linear")
 
-    def __init__(self, t: np.ndarray, y: np.ndarray):
-        self.t, self.y = t, y
+
+class _Profile:
+    """A profile y(t), zero-order hold or linear between points and held outside; exact
+    interval means of y and y^2 from a cumulative integral (vectorised)."""
+
+    def __init__(self, t: np.ndarray, y: np.ndarray, interpolation: str):
+        if interpolation not in INTERPOLATIONS:
+            raise ValueError(f"preview interpolation = {interpolation!r} is out of range "
+                             f"(allowed: {' | '.join(INTERPOLATIONS)})")
+        self.t, self.y, self.linear = t, y, interpolation == "linear"
         dt = np.diff(t)
         y0, y1 = y[:-1], y[1:]
-        self.c1 = np.concatenate([[0.0], np.cumsum(dt * (y0 + y1) / 2.0)])
-        self.c2 = np.concatenate([[0.0], np.cumsum(dt * (y0 * y0 + y0 * y1 + y1 * y1) / 3.0)])
+        if self.linear:
+            self.c1 = np.concatenate([[0.0], np.cumsum(dt * (y0 + y1) / 2.0)])
+            self.c2 = np.concatenate([[0.0], np.cumsum(dt * (y0 * y0 + y0 * y1 + y1 * y1) / 3.0)])
+        else:
+            self.c1 = np.concatenate([[0.0], np.cumsum(dt * y0)])
+            self.c2 = np.concatenate([[0.0], np.cumsum(dt * y0 * y0)])
 
     def _cum(self, tq: np.ndarray, square: bool) -> np.ndarray:
         t, y = self.t, self.y
         c = self.c2 if square else self.c1
         k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, t.size - 2)
-        yq = np.interp(tq, t, y)
         tau = tq - t[k]
         yk = y[k]
-        part = tau * ((yk * yk + yk * yq + yq * yq) / 3.0 if square else (yk + yq) / 2.0)
+        if self.linear:
+            yq = np.interp(tq, t, y)
+            part = tau * ((yk * yk + yk * yq + yq * yq) / 3.0 if square else (yk + yq) / 2.0)
+        else:
+            part = tau * (yk * yk if square else yk)
         out = c[k] + part
         # outside the profile the value is held: extend with the end value
         before = tq < t[0]
@@ -74,7 +89,8 @@ class _PiecewiseLinear:
 class PerfectPreview:
     """The trip's predicted load profile (the thesis's perfect preview)."""
 
-    def __init__(self, profile_time_s, profile_current_a=None, profile_traction_power_w=None):
+    def __init__(self, profile_time_s, profile_current_a=None, profile_traction_power_w=None,
+                 interpolation: str = "zoh"):
         t = np.asarray(profile_time_s, dtype=float).ravel()
         if t.size < 2:
             raise ValueError(f"preview profile_time_s has {t.size} point(s); at least 2 are needed")
@@ -94,9 +110,9 @@ class PerfectPreview:
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"preview {name} contains non-finite values")
             if name == "profile_current_a":
-                self._current = _PiecewiseLinear(t, a)
+                self._current = _Profile(t, a, interpolation)
             else:
-                self._power = _PiecewiseLinear(t, a)
+                self._power = _Profile(t, a, interpolation)
 
     @property
     def start_time_s(self) -> float:
@@ -107,7 +123,7 @@ class PerfectPreview:
         return float(self.time_s[-1])
 
     @classmethod
-    def from_csv(cls, path: str | Path) -> "PerfectPreview":
+    def from_csv(cls, path: str | Path, interpolation: str = "zoh") -> "PerfectPreview":
         """Read a CSV with header ``time_s,current_a[,traction_power_w]`` (the EV may give
         ``time_s,traction_power_w`` only)."""
         path = Path(path)
@@ -131,7 +147,7 @@ class PerfectPreview:
         if data.ndim != 2 or data.shape[1] != len(header):
             raise ValueError(f"{path}: every row needs {len(header)} values ({','.join(header)})")
         col = {h: data[:, i] for i, h in enumerate(header)}
-        return cls(col["time_s"], col.get("current_a"), col.get("traction_power_w"))
+        return cls(col["time_s"], col.get("current_a"), col.get("traction_power_w"), interpolation)
 
     def observe(self, time_s: float, current_a: float | None = None,
                 traction_power_w: float | None = None) -> None:

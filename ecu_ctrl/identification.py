@@ -1,0 +1,214 @@
+"""Identification of the control-oriented model (thesis section 3.1.5, eqs. 3.19-3.22).
+
+Input: a recorded run (CSV with columns time_s, current_a, velocity_mps, inlet_temp_c,
+module_temp_c) -- the ECU side never imports the plant.  The control-oriented model is
+simulated over the recording exactly as the ECU uses it (forward Euler, inputs held over
+each recording interval, started at the first recorded temperature) and its parameters
+minimise eq. 3.20, the sum of squared temperature errors, by
+``scipy.optimize.least_squares`` (trust-region reflective).  The thesis used Matlab's
+fminsearch; a least-squares solver with a Jacobian converges to the same minimiser
+far faster.
+
+Variants:
+  "three"  A1, A2, A3 (m fixed at 0.6 unless ``fit_m``), the thesis's eq. 3.21 fit;
+  "five"   plus the fan-off branch dT/dt = N A1 I^2 - (T - T_amb)/(A4 A5).  Only the
+           product A4*A5 (the module's thermal time constant) enters that branch, so A5
+           (m*c_p, J/K) is held at a physical estimate and A4 (R_th, K/W) is fitted;
+           the data must contain fan-off samples (V = 0).
+
+Parameters are optimised as ratios to the initial guess (all O(1)), which makes the
+problem well scaled although A1 ~ 5e-6 and A3 ~ -5e-3.  A3 has little leverage at high
+fan speed (the log-mean factor (1 - e^{-a})/a with a = -A3/V is within 0.1 % of 1 above
+V ~ 2.5 m/s), so the excitation must include low fan speeds for A3 to be identifiable.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .control_model import ControlModelParams, temp_rate
+
+COLUMNS = ("time_s", "current_a", "velocity_mps", "inlet_temp_c", "module_temp_c")
+VARIANTS = ("three", "five")
+#: A5 estimate for the five-parameter fit: 3 cells x ~0.8 kg (21.5 Ah PHEV cell) x ~1000 J/kgK [E]
+DEFAULT_A5_J_PER_K = 3 * 0.8 * 1000.0
+#: A4 start value when the initial parameters have none: R_th of natural convection and
+#: conduction of a module, order 1 K/W [E] (time constant A4*A5 ~ 40 min)
+DEFAULT_A4_K_PER_W = 1.0
+
+
+@dataclass
+class Recording:
+    time_s: np.ndarray
+    current_a: np.ndarray
+    velocity_mps: np.ndarray
+    inlet_temp_c: np.ndarray
+    module_temp_c: np.ndarray
+
+    def __post_init__(self):
+        arrs = [np.asarray(getattr(self, c), dtype=float).ravel() for c in COLUMNS]
+        n = arrs[0].size
+        for c, a in zip(COLUMNS, arrs):
+            if a.size != n:
+                raise ValueError(f"recording column {c} has {a.size} samples, time_s has {n}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"recording column {c} contains non-finite values")
+            setattr(self, c, a)
+        if n < 3:
+            raise ValueError(f"recording has {n} samples; at least 3 are needed")
+        if np.any(np.diff(self.time_s) <= 0):
+            raise ValueError("recording time_s must be strictly increasing")
+        if np.any(self.velocity_mps < 0):
+            raise ValueError("recording velocity_mps must be >= 0 (0 = fan off)")
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Read a recorded run (CSV with a header naming at least the five COLUMNS)."""
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(f"{path}: empty recording (expected header {','.join(COLUMNS)})") from None
+        missing = [c for c in COLUMNS if c not in header]
+        if missing:
+            raise ValueError(f"{path}: recording lacks column(s) {missing} (needs {','.join(COLUMNS)})")
+        idx = [header.index(c) for c in COLUMNS]
+        rows = []
+        for line_no, r in enumerate(reader, start=2):
+            if not r or not any(x.strip() for x in r):
+                continue
+            try:
+                rows.append([float(r[i]) for i in idx])
+            except (ValueError, IndexError):
+                raise ValueError(f"{path}:{line_no}: non-numeric or missing value") from None
+    data = np.asarray(rows, dtype=float).reshape(-1, len(COLUMNS))
+    return Recording(*(data[:, i] for i in range(len(COLUMNS))))
+
+
+def simulate(params: ControlModelParams, time_s, current_a, velocity_mps, inlet_temp_c,
+             temp0_c: float) -> np.ndarray:
+    """Control-oriented model over a recording: forward Euler with the inputs of sample k
+    held until sample k+1; returns T at every recorded time (T[0] = temp0_c)."""
+    t = np.asarray(time_s, dtype=float)
+    dt = np.diff(t)
+    i = np.asarray(current_a, dtype=float)[:-1]
+    v = np.asarray(velocity_mps, dtype=float)[:-1]
+    tin = np.asarray(inlet_temp_c, dtype=float)[:-1]
+    # eq. 3.19 is affine in T for fixed inputs: T' = T + dt (h - c (T - T_in))
+    heat = temp_rate(0.0, v, i, 0.0, params)                 # h: rate at T = T_in = 0
+    cool = heat - temp_rate(1.0, v, i, 0.0, params)          # c: the rate's slope in T
+    a = (1.0 - dt * cool).tolist()
+    b = (dt * (heat + cool * tin)).tolist()
+    out = [float(temp0_c)]
+    x = out[0]
+    for ak, bk in zip(a, b):
+        x = ak * x + bk
+        out.append(x)
+    return np.asarray(out)
+
+
+def relative_error_pct(model_temp, valid_temp) -> float:
+    """Eq. 3.22: mean of |T_i - T_valid,i| / T_valid,i x 100 (temperatures in degC, as the
+    thesis)."""
+    m = np.asarray(model_temp, dtype=float).ravel()
+    v = np.asarray(valid_temp, dtype=float).ravel()
+    if m.shape != v.shape or m.size == 0:
+        raise ValueError(f"relative_error_pct: model_temp ({m.size}) and valid_temp ({v.size}) "
+                         f"must be non-empty and equally long")
+    if np.any(v == 0):
+        raise ValueError("relative_error_pct: valid_temp contains 0 degC (eq. 3.22 divides by it)")
+    return float(np.mean(np.abs(m - v) / np.abs(v)) * 100.0)
+
+
+@dataclass
+class FitResult:
+    params: ControlModelParams
+    sse: float                 # eq. 3.20 at the optimum (K^2)
+    rmse_k: float
+    error_pct: float           # eq. 3.22 on the training data
+    success: bool
+    message: str
+    nfev: int
+
+
+def _free_names(variant: str, fit_m: bool) -> list[str]:
+    names = ["a1", "a2", "a3"]
+    if fit_m:
+        names.append("m")
+    if variant == "five":
+        names.append("a4")
+    return names
+
+
+def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = False,
+                      initial: ControlModelParams | None = None,
+                      a5_j_per_k: float | None = None) -> FitResult:
+    """Least squares of eq. 3.20 over a recording (see module docstring)."""
+    from scipy.optimize import least_squares
+
+    if variant not in VARIANTS:
+        raise ValueError(f"identification variant = {variant!r} is out of range (allowed: three | five)")
+    p0 = initial or ControlModelParams()
+    if variant == "five":
+        if not np.any(rec.velocity_mps[:-1] == 0.0):
+            raise ValueError("five-parameter fit needs fan-off samples (velocity_mps == 0) in the recording")
+        a5 = a5_j_per_k if a5_j_per_k is not None else (p0.a5 if math.isfinite(p0.a5) else DEFAULT_A5_J_PER_K)
+        a4 = p0.a4 if math.isfinite(p0.a4) else DEFAULT_A4_K_PER_W
+        if not (a5 > 0 and a4 > 0):
+            raise ValueError(f"five-parameter fit needs A4 > 0 and A5 > 0 (got {a4}, {a5})")
+        p0 = replace(p0, a4=float(a4), a5=float(a5))
+    else:
+        p0 = replace(p0, a4=float("nan"), a5=float("nan"))   # V = 0: no cooling (eq. 3.19 as is)
+    names = _free_names(variant, fit_m)
+    scale = np.array([getattr(p0, n) for n in names], dtype=float)
+    if np.any(scale == 0) or not np.all(np.isfinite(scale)):
+        raise ValueError(f"initial parameters {dict(zip(names, scale))} must be finite and non-zero")
+
+    def params_of(x):
+        return replace(p0, **{n: float(v) for n, v in zip(names, x * scale)})
+
+    def resid(x):
+        sim = simulate(params_of(x), rec.time_s, rec.current_a, rec.velocity_mps, rec.inlet_temp_c,
+                       rec.module_temp_c[0])
+        return sim - rec.module_temp_c
+
+    # ratio bounds keep signs (A1, A2, A4 > 0, A3 < 0 as in eq. 3.21; 0.1 < m < 2)
+    lb = np.full(len(names), 1e-6)
+    ub = np.full(len(names), 1e6)
+    if fit_m:
+        k = names.index("m")
+        lb[k], ub[k] = 0.1 / scale[k], 2.0 / scale[k]
+    sol = least_squares(resid, np.ones(len(names)), bounds=(lb, ub), method="trf",
+                        jac="3-point", x_scale=1.0, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    fitted = params_of(sol.x)
+    r = resid(sol.x)
+    sim = r + rec.module_temp_c
+    return FitResult(fitted, float(r @ r), float(math.sqrt(r @ r / r.size)),
+                     relative_error_pct(sim, rec.module_temp_c), bool(sol.success), str(sol.message),
+                     int(sol.nfev))
+
+
+def fit_from_csv(path: str | Path, variant: str = "three", fit_m: bool = False,
+                 initial: ControlModelParams | None = None, out_path: str | Path | None = None,
+                 a5_j_per_k: float | None = None) -> ControlModelParams:
+    """Fit from a recorded CSV; write the parameters (ControlModelParams.save) if ``out_path``."""
+    res = fit_control_model(load_recording(path), variant, fit_m, initial, a5_j_per_k)
+    if not res.success:
+        raise RuntimeError(f"{path}: identification did not converge ({res.message})")
+    if out_path is not None:
+        res.params.save(out_path)
+    return res.params
+
+
+def validation_error_pct(params: ControlModelParams, path: str | Path) -> float:
+    """Eq. 3.22 of the model against a recorded validation run (simulated from its first
+    temperature with its recorded inputs)."""
+    rec = load_recording(path)
+    sim = simulate(params, rec.time_s, rec.current_a, rec.velocity_mps, rec.inlet_temp_c, rec.module_temp_c[0])
+    return relative_error_pct(sim, rec.module_temp_c)
