@@ -70,13 +70,14 @@ def trip_prediction(scn: Scenario, out_dir: Path) -> Path:
     return path
 
 
-def _sample_s(scn: Scenario) -> float:
-    return float(scn.controller.get("sample_s", 1.0))
+def _sample_s(out: Path) -> float:
+    """The ECU's controller sample time, as the ECU recorded it."""
+    return float(json.loads((out / "ecu_summary.json").read_text())["sample_s"])
 
 
-def _ecu_cycle_times(scn: Scenario) -> dict:
-    s = _sample_s(scn)
-    return {"ECU_FAN_COMMAND": s, "ECU_STATUS": s, "ECU_DIAG": s}
+def _ecu_cycle_times(sample_s: float) -> dict:
+    """The ECU's frames go out once per controller sample (the DBC says 1 s, the default)."""
+    return {"ECU_FAN_COMMAND": sample_s, "ECU_STATUS": sample_s, "ECU_DIAG": sample_s}
 
 
 # ------------------------------------------------------------------ in-process
@@ -124,7 +125,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     recorder = can.Notifier(buses[2], [writer], timeout=0.05)
     ecu = EcuNode(buses[1], ctrl, fallback=fallback, platform=scn.platform, realtime_factor=rig.realtime_factor,
                   timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False)
-    plant = build_node(pscn, buses[0], out_dir=out, keep_rows=False)
+    plant = build_node(pscn, buses[0], out_dir=out, command_cycle_s=ctrl.sample_s, keep_rows=False)
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)   # the plant thread must get the GIL within a fraction of its step
@@ -228,7 +229,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
                           f"use --in-process, or socketcan/a real CAN interface for two processes")
     py, env = sys.executable, _python_env()
     ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
-    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
+    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out), "--command-cycle"]
     rec_cmd = [py, "-m", "btms_hil.hil", scn.source, "--out", str(out), "--record-bus"]
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: (out / f"{n}.log").open("w") for n in ("recorder", "ecu", "plant")}
@@ -244,6 +245,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     try:
         _wait_file(out / "bus.ready", start("recorder", rec_cmd), "recorder", READY_TIMEOUT_S)
         _wait_file(out / "ecu.ready", start("ecu", ecu_cmd), "ecu", READY_TIMEOUT_S)
+        plant_cmd.append((out / "ecu.ready").read_text().strip())      # the ECU's sample time
         plant = start("plant", plant_cmd)
         duration = load_cycle(scn).duration_s if not scn.duration_s else scn.duration_s
         bar = Progress(int(max(duration, 1)), f"HIL {scn.name} (2 processes)", enabled=progress)
@@ -325,7 +327,7 @@ def hil_records(scn: Scenario, out: Path, mil: RunRecord) -> tuple[RunRecord, Ru
     grid = grid[grid <= tp[-1] + 1e-9]
     dt = np.diff(grid, append=grid[-1] + (grid[-1] - grid[-2] if grid.size > 1 else 1.0))
     by_step = {int(s): i for i, s in enumerate(e.get("step", [])) if e["meas_valid"][i] == 1}
-    sample_s = _sample_s(scn)
+    sample_s = _sample_s(out)
     rec = RunRecord(f"HIL {scn.name}", temp_limit_c=mil.temp_limit_c, temp_ref_c=mil.temp_ref_c,
                     meta={"scenario": scn.source})
     for t, h in zip(grid, dt):
@@ -348,12 +350,11 @@ def _hil_summary(scn: Scenario, rec: RunRecord, fine: RunRecord, out: Path) -> d
     temp = fine.column("module_temp_c")
     t_fine = fine.column("time_s")
     grid = rec.column("time_s")
-    step = _sample_s(scn)
+    step = _sample_s(out)
     temp_next = np.interp(grid + step, t_fine, temp)
     j = math.nan if scn.platform == "ev" else closed_loop_cost(temp_next, rec.column("fan_velocity_mps"),
                                                                cost_config(scn))
-    s = summarize(rec, j)
-    s["peak_temp_c"] = float(np.max(temp))      # at the plant's 100 ms resolution
+    s = summarize(rec, j)                       # on the MIL's grid, so both rows compare like for like
     plant = json.loads((out / "plant_summary.json").read_text())
     ecu = json.loads((out / "ecu_summary.json").read_text())
     s.update(round_trip_p50_ms=ecu["round_trip_p50_ms"], round_trip_p99_ms=ecu["round_trip_p99_ms"],
@@ -476,7 +477,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     write_csv(hil, out / "hil_timeseries.csv")
     table = summary_table([s_mil, s_hil], ev=ev, columns=TABLE_COLUMNS)
     rtf = scn.rig.realtime_factor
-    log = check_log(out / "bus.log", realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(scn))
+    log = check_log(out / "bus.log", realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(_sample_s(out)))
     note = IN_PROCESS_NOTE if run["mode"] == "in-process" else PROCESSES_NOTE.format(bus=run["bus"])
     diff = (f"MIL vs HIL maximum |T_HIL - T_MIL| = {cmp['max_abs_temp_diff_k']:.4f} K at t = "
             f"{cmp['max_abs_temp_diff_at_s']:.0f} s (RMS {cmp['rms_temp_diff_k']:.4f} K, mean |dV| "
@@ -487,7 +488,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     plot_mil_vs_hil(mil, fine, hil, out / "mil_vs_hil.png", title, ev)
     plot_timing(out, out / "timing.png", f"{scn.name}: rig timing ({rtf:g}x real time)")
     timing = [
-        ("controller", f"{mil_res.record.meta.get('controller', '?')}, sample {_sample_s(scn):g} s"),
+        ("controller", f"{mil_res.record.meta.get('controller', '?')}, sample {_sample_s(out):g} s"),
         ("plant step / real-time factor", f"{scn.plant.step_s:g} s / {rtf:g}x "
                                           f"(wall step {scn.plant.step_s / rtf * 1e3:.3f} ms)"),
         ("plant steps, overruns", f"{s_hil['plant_steps']}, {s_hil['plant_overruns']}"),

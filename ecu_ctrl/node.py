@@ -26,9 +26,9 @@ What is measured (all wall seconds):
   had started (round trip > sample_s / realtime_factor).
 
 Safety: a plant frame with a bad CRC, a skipping or stalled counter or an
-out-of-range value is rejected and counted (MeasRejectCount).  If PLANT_MEASUREMENTS,
-PLANT_BATTERY or PLANT_STATUS has no valid frame younger than 3 cycle times, the step
-does not use them: MeasTimeoutActive is reported and NO command is sent, so the
+out-of-range value is rejected and counted (MeasRejectCount).  If PLANT_MEASUREMENTS or
+PLANT_BATTERY had no valid frame younger than 3 cycle times at the sample instant (the
+bus timestamp of the triggering PLANT_STATUS), the step does not use them: MeasTimeoutActive is reported and NO command is sent, so the
 plant falls back to its safe fan after its command timeout.  While no plant frames
 arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  When the
 controller's solver fails (``Command.fallback``), the rule-based fallback controller
@@ -124,10 +124,12 @@ def build_controllers(scn: EcuNodeScenario, trip_csv: str | Path | None):
         params = ControlModelParams.load(scn.resolve(scn.control_model)) if scn.control_model \
             else ControlModelParams()
         ctrl = make_controller(scn.controller, params, trip_csv)
-        fb_spec = {"type": "ev_rule_based" if scn.platform == "ev" else "rule_based"}
-        for key in ("sample_s", "v_max_mps"):
-            if key in scn.controller and scn.platform != "ev":
-                fb_spec[key] = scn.controller[key]
+        # the fallback runs at the controller's sample time; the PHEV rule's "on" velocity is
+        # the scenario's fan limit v_max_mps (default 24 m/s, the Prius fan)
+        fb_spec = {"type": "ev_rule_based" if scn.platform == "ev" else "rule_based",
+                   "sample_s": float(ctrl.sample_s)}
+        if scn.platform != "ev" and "v_max_mps" in scn.controller:
+            fb_spec["v_max_mps"] = scn.controller["v_max_mps"]
         fallback = make_controller(fb_spec, params, trip_csv)
     except (ControllerSpecError, ValueError, OSError) as exc:
         raise ConfigError(f"{scn.name}: controller: {exc}") from None
@@ -322,10 +324,13 @@ class EcuNode:
             next_k = trig.k + 1
             self._step(trig, writer)
 
-    def _fresh(self, trig: _Trigger, now: float) -> bool:
-        """All inputs have a valid frame younger than their timeout (3 cycles) now."""
+    def _fresh(self, trig: _Trigger) -> bool:
+        """Every input had a valid frame younger than its timeout (3 cycles) at the sample
+        instant, i.e. at the bus timestamp of the triggering PLANT_STATUS.  Judged on bus
+        timestamps only, so the verdict does not depend on how fast this thread woke up
+        (a late ECU shows up as round trip and overruns instead)."""
         for name, (values, stamp) in trig.inputs.items():
-            if values is None or stamp is None or now - stamp >= self.monitor.timeout_s(name) - 1e-9:
+            if values is None or stamp is None or trig.stamp_s - stamp >= self.monitor.timeout_s(name) - 1e-9:
                 return False
         return True
 
@@ -333,7 +338,7 @@ class EcuNode:
         st, mon = self.stats, self.monitor
         k, plant_time_s, stamp = trig.k, trig.plant_time_s, trig.stamp_s
         st.steps += 1
-        valid = self._fresh(trig, self.clock())
+        valid = self._fresh(trig)
         row = dict(step=k, plant_time_s=plant_time_s, meas_valid=valid)
         if not valid:
             st.meas_invalid_steps += 1
@@ -424,7 +429,8 @@ def main(argv=None) -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--trip-prediction", metavar="CSV",
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
-    ap.add_argument("--out", default=".", help="folder for ecu.csv, ecu_summary.json and the ecu.ready marker")
+    ap.add_argument("--out", default=".", help="folder for ecu.csv, ecu_summary.json and ecu.ready (written "
+                                                "once the ECU is on the bus; it holds the controller's sample time in s)")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -446,7 +452,8 @@ def main(argv=None) -> int:
         try:
             node = EcuNode(bus, ctrl, fallback=fallback, platform=scn.platform,
                            realtime_factor=scn.rig.realtime_factor, timeout_cycles=scn.rig.command_timeout_cycles,
-                           out_dir=out, keep_rows=False, on_ready=ready_file.touch)
+                           out_dir=out, keep_rows=False,
+                           on_ready=lambda: ready_file.write_text(f"{float(ctrl.sample_s)!r}\n"))
         except ValueError as exc:
             print(f"ecu: {exc}", file=sys.stderr)
             return 2

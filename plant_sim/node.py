@@ -92,9 +92,17 @@ class PlantNodeScenario:
 
     @property
     def command_cycle_s(self) -> float:
-        """Period of ECU_FAN_COMMAND: the controller's sample time (controller.sample_s),
-        else the DBC's GenMsgCycleTime.  The plant's command timeout is 3 of these."""
-        value = self.controller.get("sample_s", cycle_time_s(COMMAND))
+        """Period of ECU_FAN_COMMAND: the controller's sample time.  The plant cannot import
+        the ECU's factory, so it takes controller.sample_s from the file, else (PHEV) the DBC's
+        GenMsgCycleTime of 1 s, which is the PHEV controllers' default.  The EV controllers'
+        default differs (40 s), so an EV scenario without controller.sample_s needs
+        --command-cycle (the launchers always pass it).  The command timeout is 3 of these."""
+        value = self.controller.get("sample_s")
+        if value is None:
+            if self.platform == "ev":
+                raise ConfigError("platform ev: the plant needs the ECU's command period; give "
+                                  "controller.sample_s in the scenario or --command-cycle SECONDS")
+            return cycle_time_s(COMMAND)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 600:
             raise ConfigError(f"controller.sample_s = {value!r} is out of range (allowed: (0, 600] s)")
         return float(value)
@@ -104,10 +112,6 @@ def load_plant_scenario(path: str | Path) -> PlantNodeScenario:
     path = Path(path)
     scn = from_mapping(PlantNodeScenario, load_yaml(path), str(path))
     object.__setattr__(scn, "base_dir", str(path.resolve().parent))
-    try:
-        scn.command_cycle_s                                # noqa: B018 - validates controller.sample_s
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
     return scn
 
 
@@ -362,12 +366,13 @@ class PlantNode:
                 return
 
             flags = (timed_out, timed_out)
-            diag = (self.monitor.reject_total(COMMAND), st.overruns, diag_late * 1e3)
             for name in SEND_ORDER:
                 if t_us % cycles[name] == 0:
-                    self._send(name, self._frame(name, t_s, meas, applied, flags, diag))
+                    diag = None
                     if name == "PLANT_DIAG":
+                        diag = (self.monitor.reject_total(COMMAND), st.overruns, diag_late * 1e3)
                         diag_late = 0.0
+                    self._send(name, self._frame(name, t_s, meas, applied, flags, diag))
             if t_us % row_cycle == 0:
                 self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
                 row_late = 0.0
@@ -409,11 +414,14 @@ class PlantNode:
 
 # ---------------------------------------------------------------------------- main
 
-def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, **kwargs) -> PlantNode:
-    """The scenario's plant on its cycle, ready to run on ``bus``."""
+def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, command_cycle_s: float | None = None,
+               **kwargs) -> PlantNode:
+    """The scenario's plant on its cycle, ready to run on ``bus``; ``command_cycle_s`` is the
+    ECU's command period (default: from the scenario, see PlantNodeScenario.command_cycle_s)."""
     plant = build_plant(scn.plant, load_cycle(scn))
+    cycle = command_cycle_s or scn.command_cycle_s
     return PlantNode(bus, plant, scn.plant, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
-                     command_cycle_s=scn.command_cycle_s, timeout_cycles=scn.rig.command_timeout_cycles,
+                     command_cycle_s=cycle, timeout_cycles=scn.rig.command_timeout_cycles,
                      out_dir=out_dir, **kwargs)    # the cycle is already truncated to duration_s
 
 
@@ -430,9 +438,14 @@ def main(argv=None) -> int:
                                  description="Real-time plant process of the BTMS HIL rig.")
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", default=".", help="folder for plant.csv and plant_summary.json")
+    ap.add_argument("--command-cycle", type=float, metavar="SECONDS",
+                    help="the ECU's command period (default: controller.sample_s, else 1 s for the PHEV)")
     args = ap.parse_args(argv)
     try:
+        if args.command_cycle is not None and not 0 < args.command_cycle <= 600:
+            raise ConfigError(f"--command-cycle = {args.command_cycle:g} is out of range (allowed: (0, 600] s)")
         scn = load_plant_scenario(args.scenario)
+        cycle = args.command_cycle or scn.command_cycle_s
         stop = threading.Event()
         install_stop_handlers(stop)
         bus = open_bus(scn.rig)
@@ -443,7 +456,7 @@ def main(argv=None) -> int:
         print(f"plant: {exc}", file=sys.stderr)
         return EXIT_NO_BUS
     try:
-        node = build_node(scn, bus, out_dir=args.out, keep_rows=False)
+        node = build_node(scn, bus, out_dir=args.out, command_cycle_s=cycle, keep_rows=False)
         print(f"plant: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
               f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
         st = node.run(stop)
