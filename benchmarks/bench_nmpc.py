@@ -13,7 +13,8 @@ converged solver must produce the same trajectory):
 
 Scenarios: UDDS and 4xUS06 cell currents (plant_sim's Prius PHV powertrain when it imports,
 else a road-load model on the EPA speed traces), V_max 24 and 50 m/s, lambda 10, gamma 0.001,
-start at 30 degC.  Per cell (scenario, N_p) every solver runs the same window of samples;
+start at 30 degC; with these currents the fan is saturated nearly all the time, so
+udds_v24_g1 (gamma 1, a thesis Table 5.1 row) adds the case where it modulates.  Per cell (scenario, N_p) every solver runs the same window of samples;
 the table gives the per-step turnaround (each controller's own Command.turnaround_s: the
 solver call for CasADi, the whole step for ours; make_step wall time for do-mpc) over the
 active samples, the window's closed-loop cost, and ratios to our converged solver.
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import platform
 import sys
 import time
@@ -74,6 +76,19 @@ def load_currents():
         return {"udds": np.abs(_road_load_current(sp["udds"])),
                 "us06x4": np.abs(_road_load_current(np.tile(sp["us06"], 4)))}, \
             f"road-load model on EPA speed traces (plant_sim unavailable: {exc})"
+
+
+def parse_scenario(name: str):
+    """'udds_v24' -> ('udds', 24.0, 0.001); 'udds_v24_g1' -> gamma 1 (thesis Table 5.1 row)."""
+    parts = name.split("_")
+    try:
+        cyc, vmax = parts[0], float(parts[1][1:])
+        gam = float(parts[2][1:]) if len(parts) > 2 else 0.001
+    except (IndexError, ValueError):
+        raise SystemExit(f"scenario {name!r}: expected <udds|us06x4>_v<V_max>[_g<gamma>]") from None
+    if cyc not in ("udds", "us06x4"):
+        raise SystemExit(f"scenario {name!r}: cycle must be udds or us06x4")
+    return cyc, vmax, gam
 
 
 # ------------------------------------------------------------------ do-mpc controller
@@ -146,14 +161,44 @@ class DoMpcController:
                        iterations=int(self._mpc.solver_stats.get("iter_count", 0)), turnaround_s=dt)
 
 
+# ------------------------------------------------------------------ stderr capture
+class CaptureStderr:
+    """Redirect file descriptor 2 (CasADi's C++ warnings go there, e.g. SQP's 'NaN detected'
+    when a trial step leaves the model's domain) and count the warning lines."""
+
+    def __enter__(self):
+        import tempfile
+        sys.stderr.flush()
+        self._tmp = tempfile.TemporaryFile(mode="w+b")
+        self._saved = os.dup(2)
+        os.dup2(self._tmp.fileno(), 2)
+        self.warnings = 0
+        return self
+
+    def __exit__(self, *exc):
+        sys.stderr.flush()
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        self._tmp.seek(0)
+        text = self._tmp.read().decode(errors="replace")
+        self._tmp.close()
+        self.warnings = sum("WARNING" in line for line in text.splitlines())
+        other = [line for line in text.splitlines() if line.strip() and "WARNING" not in line]
+        if other:                                  # anything unexpected is shown, not swallowed
+            print("\n".join(other[:20]), file=sys.stderr)
+        return False
+
+
 # ------------------------------------------------------------------ solvers and loops
-OURS = ("fast", "rti", "cgmres", "fast-py")
+OURS = ("fast", "rti", "cgmres", "cgmres-raw", "fast-py")
 CASADI = ("ipopt-ss", "ipopt-ms", "sqp-ss", "sqp-ms")
 
 
 def make(name: str, cfg: NmpcConfig):
     if name in ("fast", "rti", "cgmres"):
         return FastNmpc(dataclasses.replace(cfg, solver=name), PARAMS, backend="c")
+    if name == "cgmres-raw":                     # C/GMRES without the re-initialisation safeguard
+        return FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS, backend="c", cg_reinit_rel=None)
     if name == "fast-py":
         return FastNmpc(dataclasses.replace(cfg, solver="fast"), PARAMS, backend="python")
     if name in CASADI:
@@ -210,14 +255,15 @@ def main(argv=None) -> int:
     ap.add_argument("--horizons", type=str, default=None, help="comma list of N_p (default 10,20,50,200,400)")
     ap.add_argument("--solvers", type=str, default=None, help="comma list (default: all available)")
     ap.add_argument("--scenarios", type=str, default=None,
-                    help="comma list of udds_v24,udds_v50,us06x4_v24,us06x4_v50")
+                    help="comma list of <udds|us06x4>_v<V_max>[_g<gamma>], e.g. udds_v24,us06x4_v50,udds_v24_g1")
     ap.add_argument("--steps", type=int, default=None, help="window length for every N_p (overrides defaults)")
     args = ap.parse_args(argv)
 
     horizons = [10, 20] if args.quick else [10, 20, 50, 200, 400]
     if args.horizons:
         horizons = [int(x) for x in args.horizons.split(",")]
-    scen_names = ["udds_v24", "us06x4_v50"] if args.quick else ["udds_v24", "udds_v50", "us06x4_v24", "us06x4_v50"]
+    scen_names = (["udds_v24_g1", "us06x4_v50"] if args.quick else
+                  ["udds_v24", "udds_v50", "us06x4_v24", "us06x4_v50", "udds_v24_g1"])
     if args.scenarios:
         scen_names = args.scenarios.split(",")
     solvers = list(OURS) + list(CASADI) + ["do-mpc"]
@@ -250,23 +296,25 @@ def main(argv=None) -> int:
     print("# turnaround in ms over the active samples of the window; dJ = J/J_fast - 1; "
           "x = ratio of p99 (median) to fast's")
     hdr = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'setup_s':>7} {'med_ms':>8} {'p99_ms':>8} "
-           f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'x p99':>7} {'x med':>7} {'maxit':>5} {'fail':>4}")
+           f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'x p99':>7} {'x med':>7} {'x cpu':>7} "
+           f"{'maxit':>5} {'fail':>4} {'warn':>4} {'reinit':>6}")
     print(hdr)
     print("-" * len(hdr))
     results = []
     t_all = time.perf_counter()
     for sc in scen_names:
-        cyc, vmax = sc.split("_v")
+        cyc, vmax, gam = parse_scenario(sc)
         cur = currents[cyc]
         for n in horizons:
-            cfg = NmpcConfig(horizon=n, lam=10.0, gam=0.001, v_max_mps=float(vmax))
+            cfg = NmpcConfig(horizon=n, lam=10.0, gam=gam, v_max_mps=vmax)
             steps = min(window(n), cur.size)
             base = None
             for name in solvers:
-                t0 = time.perf_counter()
-                ctrl = make(name, cfg)
-                setup = time.perf_counter() - t0
-                temps, vs, turn, cpu, status = closed_loop(ctrl, cur, steps)
+                with CaptureStderr() as cap:
+                    t0 = time.perf_counter()
+                    ctrl = make(name, cfg)
+                    setup = time.perf_counter() - t0
+                    temps, vs, turn, cpu, status = closed_loop(ctrl, cur, steps)
                 J = closed_loop_cost(temps, vs, cfg)
                 med, p99, mx = stats(turn)
                 cpu99 = stats(cpu)[1]
@@ -279,26 +327,30 @@ def main(argv=None) -> int:
                 row["dJ"] = J / base["J"] - 1.0
                 row["dT"] = float(np.max(np.abs(temps - base["temps"])))
                 row["xp99"], row["xmed"] = p99 / base["p99"], med / base["med"]
+                row["xcpu"] = cpu99 / base["cpu99"]
+                row["warn"] = cap.warnings
+                reinit = getattr(ctrl, "cg_reinit_count", None) if name.startswith("cgmres") else None
                 results.append(row)
                 print(f"{sc:<11} {n:>4} {steps:>5} {name:<9} {setup:>7.2f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
                       f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {row['dJ']:>9.1e} {row['xp99']:>7.1f} "
-                      f"{row['xmed']:>7.1f} {maxit:>5} {fail:>4}", flush=True)
+                      f"{row['xmed']:>7.1f} {row['xcpu']:>7.1f} {maxit:>5} {fail:>4} {cap.warnings:>4} "
+                      f"{'-' if reinit is None else reinit:>6}", flush=True)
 
     # whole-trip runs of our solvers: every sample of the cycle, the wall time of the loop
     print()
     print("# whole closed-loop runs (every sample of the cycle; wall = the whole loop incl. the plant step)")
     hdr2 = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'wall_s':>7} {'med_ms':>8} {'p99_ms':>8} "
-            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12}")
+            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'reinit':>6}")
     print(hdr2)
     print("-" * len(hdr2))
     whole = []
-    runs = [("us06x4_v24", 400), ("us06x4_v50", 400), ("udds_v24", 400)]
+    runs = [("us06x4_v24", 400), ("us06x4_v50", 400), ("udds_v24", 400), ("udds_v24_g1", 400)]
     if not args.quick:
-        runs += [("us06x4_v50", 50), ("udds_v24", 20)]
+        runs += [("us06x4_v50", 50), ("udds_v24", 20), ("udds_v24_g1", 20)]
     for sc, n in runs:
-        cyc, vmax = sc.split("_v")
+        cyc, vmax, gam = parse_scenario(sc)
         cur = currents[cyc]
-        cfg = NmpcConfig(horizon=n, lam=10.0, gam=0.001, v_max_mps=float(vmax))
+        cfg = NmpcConfig(horizon=n, lam=10.0, gam=gam, v_max_mps=vmax)
         for name in ("fast", "rti", "cgmres"):
             ctrl = make(name, cfg)
             t0 = time.perf_counter()
@@ -306,72 +358,70 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t0
             med, p99, mx = stats(turn)
             cpu99 = stats(cpu)[1]
-            whole.append(dict(scenario=sc, n=n, solver=name, wall=wall, p99=p99, cpu99=cpu99, steps=cur.size))
+            J = closed_loop_cost(temps, vs, cfg)
+            if name == "fast":
+                j_fast = J
+            whole.append(dict(scenario=sc, n=n, solver=name, wall=wall, p99=p99, cpu99=cpu99, steps=cur.size, J=J))
+            reinit = ctrl.cg_reinit_count if name == "cgmres" else "-"
             print(f"{sc:<11} {n:>4} {cur.size:>5} {name:<9} {wall:>7.3f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
-                  f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {closed_loop_cost(temps, vs, cfg):>12.6g}", flush=True)
+                  f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {J / j_fast - 1:>9.1e} {reinit:>6}", flush=True)
 
-    dp_line = None
+    dp_lines = []
     try:
-        from ecu_ctrl import dp as dp_mod  # the other helper's DP, when present
-        dp_line = time_dp(dp_mod, currents["us06x4"])
+        from ecu_ctrl.dp import dynamic_programming        # the other helper's DP, when present
     except ImportError:
-        dp_line = "DP: ecu_ctrl.dp not present"
-    except Exception as exc:  # noqa: BLE001 - report, never hide
-        dp_line = f"DP: could not be timed ({type(exc).__name__}: {exc})"
+        dp_lines.append("DP: ecu_ctrl.dp not present")
+    else:
+        for sc in ("us06x4_v24", "us06x4_v50", "udds_v24", "udds_v24_g1"):
+            cyc, vmax, gam = parse_scenario(sc)
+            cfg = NmpcConfig(lam=10.0, gam=gam, v_max_mps=vmax)
+            t0 = time.perf_counter()
+            res = dynamic_programming(currents[cyc], T_IN, TEMP0, cfg, PARAMS)
+            wall = time.perf_counter() - t0
+            ref = [x for x in whole if x["scenario"] == sc and x["n"] == 400 and x["solver"] == "fast"]
+            rel = f", fast N_p=400 closed loop J/J_DP - 1 = {ref[0]['J'] / res.cost - 1:+.2e}" if ref else ""
+            dp_lines.append(f"DP over {sc} ({currents[cyc].size} samples, {res.velocity_set_mps.size} fan levels, "
+                            f"default grid): {wall:.2f} s (target <= 5 s for 4xUS06), J_DP {res.cost:.6g}{rel}")
 
     print()
     print("# targets")
     for line in check_targets(results, whole, horizons):
         print(line)
-    print(dp_line)
+    for line in dp_lines:
+        print(line)
     print(f"# total benchmark wall time {time.perf_counter() - t_all:.0f} s")
     return 0
 
 
-def time_dp(dp_mod, current):
-    """Time ecu_ctrl.dp over 4xUS06 if it offers a recognisable entry point."""
-    import inspect
-    for fname in ("solve_dp", "dp_solve", "run_dp", "solve"):
-        fn = getattr(dp_mod, fname, None)
-        if callable(fn):
-            sig = inspect.signature(fn)
-            kwargs = {}
-            if "params" in sig.parameters:
-                kwargs["params"] = PARAMS
-            if "cfg" in sig.parameters:
-                kwargs["cfg"] = NmpcConfig(v_max_mps=24.0)
-            t0 = time.perf_counter()
-            fn(current, **kwargs) if "current_a" not in sig.parameters else fn(current_a=current, **kwargs)
-            return f"DP over 4xUS06 ({current.size} s): {time.perf_counter() - t0:.2f} s (target <= 5 s)"
-    return f"DP: ecu_ctrl.dp has no known entry point ({', '.join(n for n in dir(dp_mod) if not n.startswith('_'))})"
-
-
 def check_targets(results, whole, horizons):
+    """The issue's targets.  Wall-clock p99 on a shared machine includes preemption by other
+    processes (a 4 ms scheduler slice hits ~1 % of samples when the 2 cores are
+    oversubscribed), so the thread CPU time p99 is given next to it."""
     out = []
 
     def rows(solver, n):
         return [r for r in results if r["solver"] == solver and r["n"] == n]
 
-    big = [n for n in horizons if n >= 200]
     for n in sorted({400, horizons[-1]}):
         for solver, target in (("fast", "1 ms"), ("rti", "0.2 ms")):
-            sel = rows(solver, n) + [x for x in whole if x["solver"] == solver and x["n"] == n]
-            if not sel:
-                continue
-            wall = max(r["p99"] for r in sel)
-            cpu = max(r["cpu99"] for r in sel)
-            out.append(f"{solver:<5} p99 at N_p={n}: wall {fmt_ms(wall)} ms, cpu {fmt_ms(cpu)} ms "
-                       f"(worst over scenarios; target <= {target} at N_p=400)")
-    for other, need in (("do-mpc", 20.0), ("ipopt-ss", 10.0), ("ipopt-ms", 10.0)):
-        for n in big:
+            for label, sel in (("whole runs", [x for x in whole if x["solver"] == solver and x["n"] == n]),
+                               ("windows", rows(solver, n))):
+                if sel:
+                    out.append(f"{solver:<5} p99 at N_p={n} ({label}, worst scenario): wall "
+                               f"{fmt_ms(max(r['p99'] for r in sel))} ms, cpu {fmt_ms(max(r['cpu99'] for r in sel))} ms "
+                               f"(target <= {target} at N_p=400)")
+    for other, need in (("do-mpc", 20.0), ("ipopt-ss", 10.0), ("ipopt-ms", 10.0), ("sqp-ss", None),
+                        ("sqp-ms", None)):
+        for n in [n for n in horizons if n >= 200]:
             rs = rows(other, n)
             if not rs:
                 continue
-            worst = min(r["xp99"] for r in rs)
+            wp, wm, wc = (min(r[k] for r in rs) for k in ("xp99", "xmed", "xcpu"))
             eq = max(abs(r["dJ"]) for r in rs)
-            ok = worst >= need and eq <= 1e-3
-            out.append(f"{other:<8} / fast at N_p={n}: p99 ratio >= {worst:.0f}x, |dJ| <= {eq:.1e} "
-                       f"(target >= {need:.0f}x at equal cost): {'met' if ok else 'NOT met'}")
+            verdict = "" if need is None else (
+                f" (target >= {need:.0f}x at equal cost: {'met' if min(wp, wc) >= need and eq <= 1e-3 else 'NOT met'})")
+            out.append(f"{other:<8} / fast at N_p={n}: slower by >= {wp:.0f}x (p99 wall), {wm:.0f}x (median), "
+                       f"{wc:.0f}x (p99 cpu); |dJ| <= {eq:.1e}{verdict}")
     for x in whole:
         if x["scenario"].startswith("us06x4") and x["n"] == 400:
             out.append(f"whole 4xUS06 run ({x['steps']} steps) N_p=400 {x['solver']:<6} {x['scenario']}: "

@@ -27,9 +27,14 @@ Solvers (``cfg.solver``)
 ------------------------
 ``fast``   projected Newton (Bertsekas 1982, SIAM J. Control Optim. 20(2)): eps-active
            set for the box, Newton on the free inputs by the Riccati recursion, the
-           projected-arc Armijo line search; converged when the projected Newton step is
-           below ``tol * (V_max - eps)`` (m/s).  Quadratic convergence (semismooth at the
-           kinks of the soft-bound penalty); 2-4 iterations per sample when warm started.
+           projected-arc Armijo line search.  Converged when the projected Newton step is
+           below ``tol * (V_max - eps)`` (m/s), or when the Newton decrement theta
+           (~ 2 (J - J*)) is below the rounding of J, (10 + N) eps |J|: no line search can
+           then tell a better iterate from a worse one, so the full Newton step is taken
+           as a final polish.  A line search that cannot decrease J with theta above that
+           level is a failure (FAILED, never a silent plan).  Quadratic convergence
+           (semismooth at the kinks of the soft-bound penalty); 1-3 iterations per sample
+           when warm started, 2-6 from the cold mid-range guess.
 ``rti``    real-time iteration (Diehl et al. 2005): ONE such Newton iteration per sample
            from the shifted previous plan (the first sample after activation is solved
            to convergence, as the usual RTI initialisation).  Status OK when that step
@@ -41,16 +46,26 @@ Solvers (``cfg.solver``)
            step per sample from the shifted U.  It is an *approximation*: the dummy
            term biases the optimum (inputs are pushed off the bounds where the cost
            gradient is small) and k_max GMRES iterations do not solve the linear system
-           exactly.  The benchmark reports its closed-loop cost next to the converged
-           one.
+           exactly.  Two safeguards, both needed on this problem: stages whose dummy
+           input crosses 0 (or whose multiplier turns negative: the spurious branch that
+           maximises the dummy term) are projected back onto the valid branch; and a
+           step whose plan costs more than the shifted previous plan (one undamped
+           Newton step across the soft bound's kink at 40 degC can make it much worse)
+           is replaced by a converged solve and a re-initialisation (counted).  Without
+           the second, the closed-loop cost can be 2x the converged one (UDDS, gamma 1,
+           N_p 20); with it, within ~0.3 %.  The benchmark reports both.
 
 Compiled kernel
 ---------------
 The same algorithms exist twice: in C (``_fastnmpc/fastnmpc.c``, compiled on first use
 with the system C compiler into a per-user cache and loaded with ctypes) and in pure
 Python/numpy below (the fallback when no compiler is available, and the readable
-reference the C code mirrors).  ``backend="auto"`` takes C when it builds;
-``BTMS_FASTNMPC_BACKEND=python`` forces the fallback.
+reference the C code mirrors; ~100x slower).  ``backend="auto"`` takes C when it builds;
+``BTMS_FASTNMPC_BACKEND=python`` forces the fallback.  The C kernel does the whole solve
+(preview hold, heat, iterations, plan expansion) in one call without allocation; per
+sample the cost is ~8 us of Python/ctypes plus ~40 ns per stage and iteration, mostly
+the V^m power and the phi series of c(V) (reused for equal consecutive inputs: the
+control-horizon tail and runs at a bound).  See benchmarks/README.md for the numbers.
 """
 from __future__ import annotations
 
@@ -366,6 +381,9 @@ class _PyKernel:
             return U.copy(), nan, np.full(p.n + 1, np.nan), math.nan, _FAILED, 0, math.inf
         heat = p.heat_coeff * cur * cur
         if mode == 2:
+            u0 = self._expand(np.clip(U[:p.nc], p.lb, p.ub))
+            c0, _, _ = conv_coeff(u0, p.params, 0)
+            self.last_j0 = self._cost(self._simulate(temp0, t_in, heat.tolist(), c0), u0)
             Un, _, st, k, res = self.cgmres(temp0, t_in, heat, U, kmax, w_d, zeta_dt)
             if st == _FAILED:
                 return U.copy(), nan, np.full(p.n + 1, np.nan), math.nan, _FAILED, k, math.inf
@@ -410,12 +428,32 @@ class _PyKernel:
             return (F1 - F0) / hfd
 
         dU, k = _gmres(jv, -zeta_dt * F0, kmax)
-        Un = U + dU
+        Un = _cg_branch(U + dU, self.p, w_d)
         F1, temps, uf = self.cg_residual(temp0, t_in, heat_l, Un, w_d)
         if not np.all(np.isfinite(F1)) or not np.all(np.isfinite(temps)):
             return U, None, _FAILED, k, math.inf
         # residual relative to the iterate's size (the C kernel returns the same)
         return Un, temps, _OK, k, float(np.max(np.abs(F1))) / max(1.0, float(np.max(np.abs(Un))))
+
+
+def _cg_branch(U, p: _Problem, w_d):
+    """Keep C/GMRES on the valid branch of the dummy-input conditions: a Newton step that
+    takes a dummy input v through 0 (or a multiplier mu below 0) lands on the spurious
+    branch that *maximises* the dummy term and pulls u onto the wrong side of the box.  Such
+    stages are projected back: v = max(|v|, 1e-4 r), u on the circle on its own side,
+    mu = w_d / (2 v) (dF/dv = 0).  The floor biases u by at most (1e-4 r)^2 / (2 r)."""
+    nc = p.nc
+    umid, r = 0.5 * (p.ub + p.lb), 0.5 * (p.ub - p.lb)
+    vfloor = 1e-4 * r
+    u, v, mu = U[:nc], U[nc:2 * nc], U[2 * nc:]
+    bad = (v < vfloor) | (mu <= 0.0)
+    if np.any(bad):
+        vb = np.maximum(np.abs(v[bad]), vfloor)
+        side = np.where(u[bad] >= umid, 1.0, -1.0)
+        u[bad] = umid + side * np.sqrt(np.maximum(r * r - vb * vb, 0.0))
+        v[bad] = vb
+        mu[bad] = w_d / (2.0 * vb)
+    return U
 
 
 def _regularise(H, scale):
@@ -489,11 +527,16 @@ class FastNmpc(Controller):
     ``step`` per sample.  ``backend``: "auto" (compiled C when it builds, else Python),
     "c" (raise if it cannot be built) or "python".  ``gmres_kmax`` and
     ``dummy_weight`` (w_d) set the C/GMRES variant; ``zeta`` its stabilisation
-    (F decays as exp(-zeta t); zeta = 1/sample_s makes each step a full Newton step).
+    (F decays as exp(-zeta t); zeta = 1/sample_s makes each step a full Newton step);
+    ``cg_reinit_rel`` its safeguard: when the continuation step's plan costs more than
+    the shifted previous plan by this relative margin, the sample is re-solved by the
+    converged solver and C/GMRES re-initialised from it (``cg_reinit_count`` counts
+    them); None disables it (raw C/GMRES).
     """
 
     def __init__(self, cfg: NmpcConfig, params: ControlModelParams, *, backend: str | None = None,
-                 gmres_kmax: int = 10, dummy_weight: float = 1e-3, zeta: float | None = None):
+                 gmres_kmax: int = 10, dummy_weight: float = 1e-3, zeta: float | None = None,
+                 cg_reinit_rel: float | None = 1e-6):
         cfg.validate()
         if cfg.solver not in FAST_SOLVERS:
             raise ValueError(f"nmpc.solver = {cfg.solver!r} is out of range for ecu_ctrl.fast_nmpc.FastNmpc "
@@ -502,6 +545,9 @@ class FastNmpc(Controller):
             raise ValueError(f"gmres_kmax = {gmres_kmax!r} is out of range (allowed: integer >= 1)")
         if not (math.isfinite(dummy_weight) and dummy_weight > 0):
             raise ValueError(f"dummy_weight = {dummy_weight!r} is out of range (allowed: > 0)")
+        if cg_reinit_rel is not None and not (math.isfinite(cg_reinit_rel) and cg_reinit_rel >= 0):
+            raise ValueError(f"cg_reinit_rel = {cg_reinit_rel!r} is out of range (allowed: None or >= 0)")
+        self.cg_reinit_rel = cg_reinit_rel
         zeta = 1.0 / cfg.sample_s if zeta is None else zeta
         if not (math.isfinite(zeta) and 0 < zeta * cfg.sample_s <= 1.0):
             raise ValueError(f"zeta = {zeta!r} is out of range (allowed: (0, 1/sample_s = {1 / cfg.sample_s}])")
@@ -519,6 +565,7 @@ class FastNmpc(Controller):
     def reset(self) -> None:
         self._plan: np.ndarray | None = None       # last u_0..u_{Nc-1}
         self._cg_state: np.ndarray | None = None   # C/GMRES: (u, v, mu), 3*Nc
+        self.cg_reinit_count = 0                   # C/GMRES safeguard re-initialisations
 
     def default_guess(self) -> np.ndarray:
         """Initial guess when there is no previous plan: mid-range fan (as Nmpc)."""
@@ -599,7 +646,7 @@ class FastNmpc(Controller):
         cfg = self.cfg
         temp0 = meas.module_temp_c
         if math.isfinite(temp0) and temp0 < cfg.temp_act_c:
-            self.reset()                         # stale once the fan is off (as Nmpc)
+            self._plan = self._cg_state = None   # stale once the fan is off (as Nmpc)
             self.last_turnaround_s = 0.0
             return Command(fan_velocity_mps=0.0, status=SolverStatus.INACTIVE)
         t0 = time.perf_counter()
@@ -622,6 +669,15 @@ class FastNmpc(Controller):
                 shifted[(k + 1) * nc - 1] = blk[-1]
             sol, U = self._run(2, temp0, t_in, cur, shifted)
             self._cg_state = U
+            if (self.cg_reinit_rel is not None and sol.status != SolverStatus.FAILED
+                    and not sol.cost <= self._kernel.last_j0 * (1.0 + self.cg_reinit_rel) + 1e-12):
+                # safeguard: the continuation step made the plan worse than simply reusing the
+                # shifted one (it happens when the soft bound's kink is crossed) -> re-initialise
+                # from the converged solver, as at activation, and count it
+                sol, _ = self._run(0, temp0, t_in, cur, shifted[:nc])
+                if sol.status != SolverStatus.FAILED:
+                    self._cg_state = self._cg_init(sol.u_plan[:nc])
+                self.cg_reinit_count += 1
         turnaround = time.perf_counter() - t0
         self.last_turnaround_s = turnaround
         if sol.status != SolverStatus.FAILED:

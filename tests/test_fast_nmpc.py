@@ -155,6 +155,34 @@ def test_c_and_python_kernels_agree():
         np.testing.assert_allclose(a.u_plan, b.u_plan, rtol=0, atol=1e-6, err_msg=name)
 
 
+def test_c_and_python_cgmres_steps_agree():
+    if not HAVE_CC:
+        pytest.skip("no C compiler")
+    cfg = cfg_of(horizon=60, solver="cgmres")
+    a, b = FastNmpc(cfg, PARAMS, backend="c"), FastNmpc(cfg, PARAMS, backend="python")
+    start = a.solve(28.0, T_IN, UDDS[300:360]).u_plan
+    sa = a.solve(28.0, T_IN, UDDS[301:361], start)
+    sb = b.solve(28.0, T_IN, UDDS[301:361], start)
+    assert sa.iterations == sb.iterations == a.gmres_kmax
+    np.testing.assert_allclose(sa.u_plan, sb.u_plan, rtol=0, atol=1e-6)
+    assert sa.cost == pytest.approx(sb.cost, rel=1e-9)
+
+
+def test_without_a_compiler_auto_falls_back_to_python(monkeypatch, tmp_path):
+    import ecu_ctrl._fastnmpc as fk
+    monkeypatch.setattr(fk, "_lib", None)                       # forget the loaded library
+    monkeypatch.setattr(fk, "_cache_dirs", lambda: iter([tmp_path]))
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))                   # no cc/gcc/clang on PATH
+    monkeypatch.delenv("BTMS_FASTNMPC_BACKEND", raising=False)
+    with pytest.warns(RuntimeWarning, match="pure-Python kernel"):
+        ctrl = FastNmpc(cfg_of(), PARAMS)
+    assert ctrl.backend == "python"
+    assert ctrl.solve(30.0, T_IN, UDDS[300:320]).status == SolverStatus.OK
+    with pytest.raises(RuntimeError, match="backend 'c' is unavailable"):
+        FastNmpc(cfg_of(), PARAMS, backend="c")
+
+
 # ------------------------------------------------------------------ constraints at the bounds
 def test_fan_saturated_at_vmax_under_big_current():
     cfg = cfg_of(horizon=50)
@@ -271,6 +299,23 @@ def test_cgmres_closed_loop_accuracy():
     assert np.max(np.abs(t_c - t_f)) < 0.02
 
 
+def test_cgmres_safeguard_above_the_soft_bound():
+    """Above 40 degC (the soft bound's kink, rho = 1e4) one undamped Newton step per sample
+    lets raw C/GMRES drift; the re-initialisation safeguard keeps it on the converged loop."""
+    cfg = cfg_of(horizon=20, gam=1.0)
+    cur = UDDS * 1.2
+    t_f, v_f, _ = closed_loop(FastNmpc(cfg, PARAMS), cur, 500, temp0=30.0)
+    assert t_f.max() > 45.0                                  # the case: long above the soft bound
+    safe = FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS)
+    t_s, v_s, _ = closed_loop(safe, cur, 500, temp0=30.0)
+    raw = FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS, cg_reinit_rel=None)
+    t_r, v_r, _ = closed_loop(raw, cur, 500, temp0=30.0)
+    j_f, j_s, j_r = (closed_loop_cost(t, v, cfg) for t, v in ((t_f, v_f), (t_s, v_s), (t_r, v_r)))
+    assert safe.cg_reinit_count > 0 and raw.cg_reinit_count == 0
+    assert abs(j_s - j_f) <= 1e-3 * j_f and np.max(np.abs(t_s - t_f)) < 0.01
+    assert j_r > j_s
+
+
 # ------------------------------------------------------------------ controller behaviour
 @pytest.mark.parametrize("solver", ["fast", "rti", "cgmres"])
 def test_inactive_below_activation_and_fallback_on_failure(solver):
@@ -304,3 +349,5 @@ def test_bad_settings_are_rejected_with_the_allowed_range():
         FastNmpc(cfg_of(solver="cgmres"), PARAMS, gmres_kmax=0)
     with pytest.raises(ValueError, match="backend"):
         FastNmpc(cfg_of(), PARAMS, backend="fortran")
+    with pytest.raises(ValueError, match="cg_reinit_rel"):
+        FastNmpc(cfg_of(solver="cgmres"), PARAMS, cg_reinit_rel=-1.0)

@@ -41,7 +41,7 @@ _dp = ctypes.c_void_p
 class _Call(ctypes.Structure):
     _fields_ = ([("prob", ctypes.POINTER(_Prob)), ("cur", _dp), ("u", _dp), ("uplan", _dp), ("T", _dp),
                  ("work", _dp)]
-                + [(k, ctypes.c_double) for k in ("T0", "Tin", "w_d", "zeta_dt", "J", "res")]
+                + [(k, ctypes.c_double) for k in ("T0", "Tin", "w_d", "zeta_dt", "J", "res", "J0")]
                 + [(k, ctypes.c_int) for k in ("m", "mode", "max_iter", "kmax", "iters", "status")])
 
 
@@ -136,7 +136,8 @@ class CKernel:
 
     def run(self, mode, temp0, t_in, current, U, max_iter=0, kmax=0, w_d=0.0, zeta_dt=1.0):
         """mode 0: converged Newton, 1: one iteration, 2: C/GMRES step (U = u, v, mu), 3: evaluate.
-        Returns (U, u_plan, temps, J, status, iterations, residual)."""
+        Returns (U, u_plan, temps, J, status, iterations, residual); after mode 2,
+        ``last_j0`` is the cost of the (clipped) input plan before the step."""
         if kmax > self._kmax:
             self._alloc(kmax)
         m = min(current.size, self.n)
@@ -148,4 +149,5 @@ class CKernel:
         if mode == 2:
             c.kmax, c.w_d, c.zeta_dt = kmax, w_d, zeta_dt
         st = self._lib.fn_run(self._callp)
+        self.last_j0 = c.J0
         return (self._u[:k].copy(), self._uplan.copy(), self._T.copy(), c.J, st, c.iters, c.res)

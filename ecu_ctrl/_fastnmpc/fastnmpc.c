@@ -27,6 +27,7 @@ typedef struct {
     double *work;          /* fn_work_size() doubles */
     double T0, Tin, w_d, zeta_dt;
     double J, res;         /* out: plan cost; C/GMRES residual max|F|/max(1,max|U|) after the step */
+    double J0;             /* out (mode 2): cost of the box-clipped input plan before the step */
     int m, mode, max_iter, kmax;   /* mode 0 converged, 1 one iteration, 2 C/GMRES step, 3 evaluate */
     int iters, status;     /* out */
 } fn_call;
@@ -466,6 +467,20 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             for (int l = 0; l < n3; l++) xv[l] += V[i * n3 + l] * y[i];
     }
     for (int i = 0; i < n3; i++) Ut[i] = U[i] + xv[i];
+    /* stay on the valid branch (_cg_branch): v > 0 and mu > 0, else project the stage back */
+    {
+        int nc = P->nc;
+        double umid = 0.5 * (P->ub + P->lb), r = 0.5 * (P->ub - P->lb), vfloor = 1e-4 * r;
+        for (int j = 0; j < nc; j++) {
+            double *uj = &Ut[j], *vj = &Ut[nc + j], *mj = &Ut[2 * nc + j];
+            if (*vj < vfloor || *mj <= 0.0) {
+                double vb = fabs(*vj) > vfloor ? fabs(*vj) : vfloor, rr = r * r - vb * vb;
+                *uj = umid + (*uj >= umid ? 1.0 : -1.0) * sqrt(rr > 0.0 ? rr : 0.0);
+                *vj = vb;
+                *mj = w_d / (2.0 * vb);
+            }
+        }
+    }
     cg_residual(P, T0, Tin, heat, Ut, w_d, F1, T, ws);
     double res = 0.0, un = 1.0;
     for (int i = 0; i < n3; i++) {
@@ -498,6 +513,8 @@ int fn_run(fn_call *C)
     if (!ok) return C->status = FN_FAILED;
     int st;
     if (C->mode == 2) {
+        for (int j = 0; j < n; j++) C->uplan[j] = clip(C->u[j < nc ? j : nc - 1], P->lb, P->ub);
+        C->J0 = simulate(P, C->T0, C->Tin, heat, C->uplan, w, C->T);
         st = fn_cgmres(P, C->T0, C->Tin, heat, C->u, C->T, C->kmax, C->w_d, C->zeta_dt, w, &C->iters, &C->res);
         if (st == FN_FAILED) return C->status = st;
         /* the applied plan is the box-clipped one: report its own prediction and cost */
