@@ -1,0 +1,242 @@
+"""Benchmarks (rule-based, always-on, PID), the NMPC against them, and the controller factory.
+
+The plant is the control-oriented model (eq. 3.19) at the controller sample; the
+current profiles are built here (no drive-cycle files needed).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ecu_ctrl.control_model import ControlModelParams, step_euler
+from ecu_ctrl.controller import Measurement, Preview, SolverStatus
+from ecu_ctrl.factory import ControllerSpecError, make_controller, parse_controller_spec
+from ecu_ctrl.nmpc import Nmpc
+from ecu_ctrl.nmpc_config import NmpcConfig
+from ecu_ctrl.pid import PidController, linearise_phev, simc_pi_first_order
+from ecu_ctrl.rule_based import AlwaysOnController, RuleBasedController
+
+P = ControlModelParams()
+
+
+def udds_like_current(n=1369, seed=7, scale=0.55):
+    """Stop-and-go cell current (A): ramps to 60-150 A, cruise 15-45 A, regen, idle;
+    scale 0.55 gives ~21 A RMS (a rule-based fan at 24 m/s then cycles ~50 % duty)."""
+    rng = np.random.default_rng(seed)
+    out: list[float] = []
+    while len(out) < n:
+        out += list(np.linspace(0.0, rng.uniform(60, 150), int(rng.integers(8, 20))))
+        out += [rng.uniform(15, 45)] * int(rng.integers(15, 60))
+        out += [-rng.uniform(20, 60)] * int(rng.integers(6, 12))
+        out += [0.0] * int(rng.integers(10, 40))
+    return scale * np.array(out[:n])
+
+
+def run(ctrl, cur, temp0_c, inlet_c=25.0, dt=1.0):
+    temp, temps, vel, cmds = temp0_c, [], [], []
+    n_prev = int(getattr(ctrl, "preview_samples", 0) or 0)
+    for k in range(cur.size):
+        prev = Preview(current_a=np.abs(cur[k:k + n_prev])) if n_prev else Preview()
+        cmd = ctrl.step(Measurement(k * dt, temp, inlet_c), prev)
+        temp = float(step_euler(temp, cmd.fan_velocity_mps, cur[k], inlet_c, P, dt))
+        temps.append(temp)
+        vel.append(cmd.fan_velocity_mps)
+        cmds.append(cmd)
+    return np.array(temps), np.array(vel), cmds
+
+
+# ------------------------------------------------------------------ rule-based, always on
+
+def test_rule_based_hysteresis():
+    rb = RuleBasedController()
+    seq = [30, 34.9, 35.0, 34, 33.5, 33.0, 33.5, 34.9, 35.1]
+    want = [0, 0, 24, 24, 24, 0, 0, 0, 24]
+    got = [rb.step(Measurement(float(k), t, 25.0), Preview()).fan_velocity_mps for k, t in enumerate(seq)]
+    assert got == want
+    rb.reset()
+    assert rb.step(Measurement(0.0, 34.0, 25.0), Preview()).fan_velocity_mps == 0.0
+    with pytest.raises(ValueError, match="off_temp_c"):
+        RuleBasedController(on_temp_c=33.0, off_temp_c=35.0)
+
+
+def test_always_on_is_constant_and_the_actuator_limit():
+    cur = udds_like_current(600, scale=1.0)
+    t_on, v_on, _ = run(AlwaysOnController(24.0), cur, 30.0)
+    t_rb, _, _ = run(RuleBasedController(), cur, 30.0)
+    assert np.all(v_on == 24.0)
+    assert np.all(t_on <= t_rb + 1e-12)          # the existing fan at full speed bounds what rules can do
+
+
+# ------------------------------------------------------------------ PID
+
+def test_pid_tuning_is_simc_of_the_linearised_model():
+    ctrl = PidController.from_model(P, setpoint_c=33.0, op_temp_c=35.0, op_velocity_mps=12.0,
+                                    op_inlet_temp_c=25.0, tau_c_s=100.0)
+    # independent linearisation: c(V) = A2 V^m L(a), a = -A3/V, L(a) = (1 - e^-a)/a
+    v, dT = 12.0, 10.0
+
+    def c(vv):
+        a = -P.a3 / vv
+        return P.a2 * vv ** P.m * (1 - math.exp(-a)) / a
+    dc = (c(v * (1 + 1e-6)) - c(v * (1 - 1e-6))) / (2e-6 * v)
+    tau, gain = 1.0 / c(v), -dc * dT / c(v)
+    theta = 0.5
+    assert ctrl.linear_model.tau_s == pytest.approx(tau, rel=1e-6)
+    assert ctrl.linear_model.gain_k_per_mps == pytest.approx(gain, rel=1e-5)
+    assert ctrl.core.kp == pytest.approx(tau / (-gain * (100.0 + theta)), rel=1e-5)
+    assert ctrl.core.ti_s == pytest.approx(min(tau, 4 * 100.5), rel=1e-9)
+    with pytest.raises(ValueError, match="inlet"):
+        linearise_phev(P, 25.2, 12.0, 25.0)
+    with pytest.raises(ValueError):
+        simc_pi_first_order(1.0, -1.0, 0.0, 10.0)
+
+
+def test_pid_integral_action_removes_the_offset():
+    ctrl = PidController.from_model(P, setpoint_c=33.0)
+    cur = np.full(6000, 22.0)                  # needs ~12 m/s at 33 degC: inside the limits
+    temps, vel, _ = run(ctrl, cur, 30.0)
+    assert abs(temps[-1] - 33.0) < 0.02
+    assert 0.0 < vel[-1] < 24.0                # settled inside the limits (not bang-bang)
+
+
+@pytest.mark.parametrize("aw", ["back_calculation", "clamping"])
+def test_pid_anti_windup(aw):
+    """Hold the module far above the setpoint for 20 min (output saturated at V_max), then
+    drop it below: with anti-windup the fan leaves saturation at once; without it the
+    wound-up integrator keeps the fan at V_max for minutes."""
+    def saturate_then_release(anti_windup):
+        pid = PidController(kp=20.0, ti_s=400.0, setpoint_c=33.0, v_max_mps=24.0, anti_windup=anti_windup)
+        for k in range(1200):
+            assert pid.step(Measurement(float(k), 40.0, 25.0), Preview()).fan_velocity_mps == 24.0
+        integ = pid.core.integral
+        out = [pid.step(Measurement(1200.0 + k, 32.0, 25.0), Preview()).fan_velocity_mps for k in range(600)]
+        return integ, np.array(out)
+
+    integ, out = saturate_then_release(aw)
+    integ_none, out_none = saturate_then_release("none")
+    assert integ <= 24.0 + 1e-9                  # integrator parked at (or below) the limit
+    assert integ_none > 10 * 24.0                # reference: it winds up without anti-windup
+    assert out[0] < 24.0                         # leaves saturation on the first sample
+    assert np.all(out_none[:300] == 24.0)        # the wound-up one stays saturated > 5 min
+
+
+# ------------------------------------------------------------------ NMPC vs rule-based (thesis Fig. 5.10)
+
+def test_nmpc_far_less_fan_effort_than_rule_based_on_udds_like_load():
+    """The thesis's UDDS result (about 80 % less fan input, slightly better temperature).
+
+    Why it holds: the rule-based fan cycles between off and V_max with duty d to hold its
+    33-35 degC band; a constant velocity giving the same mean cooling is V = V_max d^(1/m)
+    (cooling ~ V^m, m = 0.6), so its effort V^2 is d^(2/m - 1) ~ 0.2 of the rule-based
+    effort at d = 0.5.  The NMPC (thesis weights w1 = 10, w2 = 0.001, T_ref at the lower
+    edge of the rule-based band) finds that continuous low velocity itself.
+    """
+    cur = udds_like_current()
+    t_rb, v_rb, _ = run(RuleBasedController(), cur, 33.0)
+    duty = np.mean(v_rb > 0)
+    assert 0.3 < duty < 0.7                      # the rule-based fan really cycles
+    cfg = NmpcConfig(horizon=10, lam=10.0, gam=0.001, temp_ref_c=33.0)
+    t_mp, v_mp, cmds = run(Nmpc(cfg, P), cur, 33.0)
+    assert all(c.status == SolverStatus.OK and not c.fallback for c in cmds)
+    effort_rb, effort_mp = np.sum(v_rb ** 2), np.sum(v_mp ** 2)
+    assert effort_mp < 0.5 * effort_rb
+    assert t_mp.max() <= t_rb.max()
+
+
+def test_longer_horizons_start_the_fan_earlier():
+    """Thesis Figure 5.11: longer prediction -> earlier fan activation, higher velocities,
+    less temperature rise.  A 45 A load starts at t = 300 s; horizons 10 s, 50 s, 200 s
+    (5 s samples)."""
+    dt, n = 5.0, 140
+    cur = np.where(np.arange(n + 80) * dt < 300, 10.0, 45.0)
+    start, peak, effort = {}, {}, {}
+    for horizon in (2, 10, 40):
+        cfg = NmpcConfig(horizon=horizon, lam=10.0, gam=0.001, temp_ref_c=33.0, sample_s=dt)
+        temps, vel = _run_preview(cfg, cur, n, dt)
+        start[horizon] = np.argmax(vel > 1.0) * dt
+        peak[horizon], effort[horizon] = temps.max(), np.sum(vel ** 2) * dt
+    assert start[40] < start[10] < start[2]
+    assert start[40] <= 300.0                    # the 200 s horizon acts before the load arrives
+    assert peak[40] < peak[10] < peak[2]
+    assert effort[40] > effort[2]
+
+
+def _run_preview(cfg, cur, n, dt):
+    m = Nmpc(cfg, P)
+    temp, temps, vel = 31.0, [], []
+    for k in range(n):
+        cmd = m.step(Measurement(k * dt, temp, 25.0), Preview(current_a=cur[k:k + cfg.horizon]))
+        temp = float(step_euler(temp, cmd.fan_velocity_mps, cur[k], 25.0, P, dt))
+        temps.append(temp)
+        vel.append(cmd.fan_velocity_mps)
+    return np.array(temps), np.array(vel)
+
+
+# ------------------------------------------------------------------ factory
+
+def _trip_csv(tmp_path, n=200):
+    path = tmp_path / "trip.csv"
+    t = np.arange(float(n))
+    np.savetxt(path, np.column_stack([t, 30 + 10 * np.sin(t / 10), 5000 + 1000 * np.sin(t / 7)]),
+               delimiter=",", header="time_s,current_a,traction_power_w", comments="")
+    return path
+
+
+def test_factory_builds_every_type(tmp_path):
+    trip = _trip_csv(tmp_path)
+    cases = {
+        "rule_based": ({"v_max_mps": 24.0}, "RuleBasedController"),
+        "always_on": ({"velocity_mps": 12.0}, "AlwaysOnController"),
+        "pid": ({"setpoint_c": 33.0, "lam": 10.0}, "PidController"),
+        "nmpc": ({"solver": "ipopt", "shooting": "single", "horizon": 10}, "Nmpc"),
+        "dp": ({"dp_levels": 8, "dp_nodes": 41}, "DpController"),
+        "ev_nmpc": ({"horizon": 5}, "EvNmpc"),
+        "ev_pid": ({}, "EvPidController"),
+        "ev_dp": ({}, "EvDpController"),
+        "ev_rule_based": ({}, "EvRuleBasedController"),
+    }
+    for ctype, (extra, cls) in cases.items():
+        ctrl = make_controller({"type": ctype, **extra}, ControlModelParams(), trip)
+        assert type(ctrl).__name__ == cls
+        assert hasattr(ctrl, "preview_provider") and hasattr(ctrl, "preview_samples")
+    nm = make_controller({"type": "nmpc", "horizon": 10, "preview": {"mode": "smoothed", "tau_s": 60}}, None, None)
+    assert type(nm.preview_provider).__name__ == "SmoothedPreview" and nm.preview_samples == 10
+    # a step through the factory-made NMPC with its own provider
+    prev = nm.preview_provider.window(0.0, nm.preview_samples, nm.sample_s)
+    assert nm.step(Measurement(0.0, 30.0, 25.0), prev).status in (SolverStatus.OK, SolverStatus.INACTIVE)
+
+
+def test_factory_fast_backend_is_the_other_module(tmp_path):
+    ctrl = make_controller({"type": "nmpc", "solver": "fast", "horizon": 10}, ControlModelParams(),
+                           _trip_csv(tmp_path))
+    assert type(ctrl).__module__ == "ecu_ctrl.fast_nmpc"
+
+
+@pytest.mark.parametrize("spec,needle", [
+    ({"type": "nmpc", "horizon": 0}, "horizon"),
+    ({"type": "nmpc", "horizn": 10}, "horizn"),
+    ({"type": "nmpc", "solver": "newton"}, "solver"),
+    ({"type": "rule_based", "v_max_mps": "fast"}, "v_max_mps"),
+    ({"type": "rule_based", "on_temp_c": 30.0}, "off_temp_c"),
+    ({"type": "always_on", "velocity_mps": -1.0}, "velocity_mps"),
+    ({"type": "pid", "anti_windup": "magic"}, "anti_windup"),
+    ({"type": "pid", "kp": 1.0}, "ti_s"),
+    ({"type": "nmpc", "preview": "oracle"}, "preview"),
+    ({"type": "nmpc", "zeta": 1.0}, "zeta"),
+    ({"type": "ev_nmpc", "p_max_w": -5.0}, "p_max_w"),
+    ({"type": "ev_nmpc", "v_max_mps": 24.0}, "v_max_mps"),
+    ({"type": "warp_drive"}, "type"),
+])
+def test_factory_rejects_bad_specs_naming_the_key(spec, needle, tmp_path):
+    with pytest.raises(ControllerSpecError, match=needle):
+        make_controller(spec, ControlModelParams(), _trip_csv(tmp_path))
+
+
+def test_factory_needs_a_trip_profile_for_perfect_preview_and_dp():
+    with pytest.raises(ControllerSpecError, match="trip"):
+        make_controller({"type": "nmpc"}, ControlModelParams(), None)
+    with pytest.raises(ControllerSpecError, match="trip"):
+        make_controller({"type": "dp"}, ControlModelParams(), None)
+    assert parse_controller_spec({"type": "nmpc", "horizon": 20.0})["horizon"] == 20
