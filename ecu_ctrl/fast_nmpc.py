@@ -46,14 +46,16 @@ Solvers (``cfg.solver``)
            step per sample from the shifted U.  It is an *approximation*: the dummy
            term biases the optimum (inputs are pushed off the bounds where the cost
            gradient is small) and k_max GMRES iterations do not solve the linear system
-           exactly.  Two safeguards, both needed on this problem: stages whose dummy
-           input crosses 0 (or whose multiplier turns negative: the spurious branch that
-           maximises the dummy term) are projected back onto the valid branch; and a
+           exactly.  Two safeguards, both needed on this problem: stages whose multiplier
+           turns negative (the spurious branch that maximises the dummy term) are
+           projected back onto the valid branch; and a
            step whose plan costs more than the shifted previous plan (one undamped
            Newton step across the soft bound's kink at 40 degC can make it much worse)
            is replaced by a converged solve and a re-initialisation (counted).  Without
-           the second, the closed-loop cost can be 2x the converged one (UDDS, gamma 1,
-           N_p 20); with it, within ~0.3 %.  The benchmark reports both.
+           the first the closed loop can cost 2x the converged one (UDDS, gamma 1, N_p 20),
+           without the second still +9 % (N_p 50); with both it stays within 0.1 % on
+           the benchmark's scenarios, but it re-initialises on up to ~40 % of the samples
+           there, so it is never cheaper than ``fast``.  The benchmark reports both.
 
 Compiled kernel
 ---------------
@@ -438,15 +440,17 @@ class _PyKernel:
 
 def _cg_branch(U, p: _Problem, w_d):
     """Keep C/GMRES on the valid branch of the dummy-input conditions: a Newton step that
-    takes a dummy input v through 0 (or a multiplier mu below 0) lands on the spurious
-    branch that *maximises* the dummy term and pulls u onto the wrong side of the box.  Such
-    stages are projected back: v = max(|v|, 1e-4 r), u on the circle on its own side,
-    mu = w_d / (2 v) (dF/dv = 0).  The floor biases u by at most (1e-4 r)^2 / (2 r)."""
+    takes a multiplier mu through 0 lands on the spurious branch (mu v = w_d/2 with both
+    negative), which *maximises* the dummy term and pulls u away from the optimum.  Such
+    stages are projected back: v = max(|v|, 1e-8 r), u on the circle on its own side,
+    mu = w_d / (2 v) (dF/dv = 0).  A slightly negative v with mu > 0 is left alone: at a
+    saturated stage the true v is tiny (~ w_d r / |dJ/du|), Newton overshoots it and
+    corrects itself next step (projecting those too made UDDS/4xUS06 worse, measured)."""
     nc = p.nc
     umid, r = 0.5 * (p.ub + p.lb), 0.5 * (p.ub - p.lb)
-    vfloor = 1e-4 * r
+    vfloor = 1e-8 * r
     u, v, mu = U[:nc], U[nc:2 * nc], U[2 * nc:]
-    bad = (v < vfloor) | (mu <= 0.0)
+    bad = mu <= 0.0
     if np.any(bad):
         vb = np.maximum(np.abs(v[bad]), vfloor)
         side = np.where(u[bad] >= umid, 1.0, -1.0)

@@ -300,20 +300,20 @@ def test_cgmres_closed_loop_accuracy():
 
 
 def test_cgmres_safeguard_above_the_soft_bound():
-    """Above 40 degC (the soft bound's kink, rho = 1e4) one undamped Newton step per sample
-    lets raw C/GMRES drift; the re-initialisation safeguard keeps it on the converged loop."""
-    cfg = cfg_of(horizon=20, gam=1.0)
-    cur = UDDS * 1.2
-    t_f, v_f, _ = closed_loop(FastNmpc(cfg, PARAMS), cur, 500, temp0=30.0)
-    assert t_f.max() > 45.0                                  # the case: long above the soft bound
+    """With gamma = 1 the fan modulates while T runs above 40 degC (the soft bound's kink,
+    rho = 1e4): one undamped Newton step per sample lets raw C/GMRES drift off (25 % worse
+    here), the re-initialisation safeguard keeps it on the converged loop."""
+    cfg = cfg_of(horizon=50, gam=1.0)
+    t_f, v_f, _ = closed_loop(FastNmpc(cfg, PARAMS), UDDS, 800, temp0=30.0)
+    assert t_f.max() > 40.0                                   # the case: above the soft bound
     safe = FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS)
-    t_s, v_s, _ = closed_loop(safe, cur, 500, temp0=30.0)
+    t_s, v_s, _ = closed_loop(safe, UDDS, 800, temp0=30.0)
     raw = FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS, cg_reinit_rel=None)
-    t_r, v_r, _ = closed_loop(raw, cur, 500, temp0=30.0)
+    t_r, v_r, _ = closed_loop(raw, UDDS, 800, temp0=30.0)
     j_f, j_s, j_r = (closed_loop_cost(t, v, cfg) for t, v in ((t_f, v_f), (t_s, v_s), (t_r, v_r)))
     assert safe.cg_reinit_count > 0 and raw.cg_reinit_count == 0
     assert abs(j_s - j_f) <= 1e-3 * j_f and np.max(np.abs(t_s - t_f)) < 0.01
-    assert j_r > j_s
+    assert j_r > 1.01 * j_s
 
 
 # ------------------------------------------------------------------ controller behaviour

@@ -467,13 +467,13 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             for (int l = 0; l < n3; l++) xv[l] += V[i * n3 + l] * y[i];
     }
     for (int i = 0; i < n3; i++) Ut[i] = U[i] + xv[i];
-    /* stay on the valid branch (_cg_branch): v > 0 and mu > 0, else project the stage back */
+    /* stay on the valid branch (_cg_branch): mu > 0, else project the stage back */
     {
         int nc = P->nc;
-        double umid = 0.5 * (P->ub + P->lb), r = 0.5 * (P->ub - P->lb), vfloor = 1e-4 * r;
+        double umid = 0.5 * (P->ub + P->lb), r = 0.5 * (P->ub - P->lb), vfloor = 1e-8 * r;   /* only sign flips: see _cg_branch */
         for (int j = 0; j < nc; j++) {
             double *uj = &Ut[j], *vj = &Ut[nc + j], *mj = &Ut[2 * nc + j];
-            if (*vj < vfloor || *mj <= 0.0) {
+            if (*mj <= 0.0) {
                 double vb = fabs(*vj) > vfloor ? fabs(*vj) : vfloor, rr = r * r - vb * vb;
                 *uj = umid + (*uj >= umid ? 1.0 : -1.0) * sqrt(rr > 0.0 ? rr : 0.0);
                 *vj = vb;
