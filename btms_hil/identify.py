@@ -5,8 +5,10 @@
    held 60-300 s), sampled at 1 s: time_s, current_a, velocity_mps, inlet_temp_c,
    module_temp_c -> ``identification_data.csv``.  That file is all the ECU side sees
    (``ecu_ctrl.identification`` reads recorded runs; it never imports the plant).
-2. Fit eq. 3.19 by least squares of eq. 3.20 (three parameters; and the five-parameter
-   variant with the fan-off branch).
+2. Fit eq. 3.19 by least squares of eq. 3.20 (three parameters and the exponent m; and the
+   five-parameter variant with the fan-off branch).  m is fitted by default because our
+   plant's conductance is forced convection in parallel with the fan-off path, which no
+   single Zukauskas exponent describes (``--fixed-m`` keeps m = 0.6).
 3. Validate per cycle (FTP-75, UDDS, US06, each with its own excitation): relative
    error of eq. 3.22, printed next to the thesis's 0.474 %, 0.776 %, 1.56 %.
 4. Write the fitted parameters to a YAML file the ECU loads (scenario key
@@ -81,7 +83,7 @@ def write_csv(data: dict[str, np.ndarray], path: Path) -> Path:
 
 
 def run_identification(out_dir: Path, v_max_mps: float = 24.0, plant_cfg: PlantConfig | None = None,
-                       seed: int = 1, verbose: bool = True) -> dict:
+                       seed: int = 1, fit_m: bool = True, verbose: bool = True) -> dict:
     """Steps 1-4 above; returns the parameters and the per-cycle errors."""
     from ecu_ctrl import identification as ident
 
@@ -92,7 +94,7 @@ def run_identification(out_dir: Path, v_max_mps: float = 24.0, plant_cfg: PlantC
     train_csv = write_csv(train, out_dir / "identification_data.csv")
     fits = {}
     for variant in ("three", "five"):
-        fits[variant] = ident.fit_from_csv(train_csv, variant=variant)
+        fits[variant] = ident.fit_from_csv(train_csv, variant=variant, fit_m=fit_m)
     rows = []
     for i, name in enumerate(("ftp75", "udds", "us06")):
         cyc = DriveCycle.load(name)
@@ -120,8 +122,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/identification", help="output folder")
     ap.add_argument("--v-max", type=float, default=24.0, help="excitation range of the fan (m/s)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--fixed-m", action="store_true",
+                    help="keep the exponent m at 0.6 (Zukauskas, Re 1e3-2e5) instead of fitting it")
     args = ap.parse_args(argv)
-    run_identification(Path(args.out), args.v_max, seed=args.seed)
+    run_identification(Path(args.out), args.v_max, seed=args.seed, fit_m=not args.fixed_m)
     return 0
 
 

@@ -1,0 +1,8 @@
+# Four US06 with the NMPC and an upsized fan (V_max 50 m/s): Table 5.1 row (4xUS06, N_p 10, w1 10, w2 0)
+name: 4xus06_nmpc_v50
+platform: phev
+cycle: 4xus06
+plant: {model: high_fidelity, cabin_temp_c: 25.0, initial_temp_c: 25.0, initial_soc: 0.85}
+controller: {type: nmpc, solver: ipopt, shooting: single, horizon: 10, lam: 10.0, gam: 0.0, v_max_mps: 50.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: 20.0}
+control_model: control_model.yaml   # identified against the plant (btms identify)

@@ -1,0 +1,9 @@
+# UDDS from a warm pack with the NMPC: Table 5.1 row (UDDS, N_p 400 s, w1 10, w2 1, V_max 24),
+# solved by the structure-exploiting fast solver (same optimum as IPOPT, which takes ~0.1-0.6 s per step here: solver: ipopt).
+name: udds_warm_nmpc
+platform: phev
+cycle: udds
+plant: {model: high_fidelity, cabin_temp_c: 25.0, initial_temp_c: 33.0, initial_soc: 0.85}
+controller: {type: nmpc, solver: fast, horizon: 400, lam: 10.0, gam: 1.0, v_max_mps: 24.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: 10.0}
+control_model: control_model.yaml   # identified against the plant (btms identify)
