@@ -13,12 +13,13 @@ the candump log (the third-party client's view) and the plant's own records:
     -> kill -9 of the ECU in mid command cycle                      test 3: safe fan in < 3 cycles
     -> SIGINT plant, stop candump
 
-The scenario (tests/data/vcan_canutils.yaml) runs at 1.5x real time with a 0.1 s plant step,
+The scenario (tests/data/vcan_canutils.yaml) runs in real time (1.0x) with a 0.1 s plant step,
 which the guest keeps (overruns are reported).  The rule-based ECU commands 12 m/s (the
 module starts above its 35 degC threshold), the plant's safe fan is 30 m/s and every
 injected command asks for 77.77 m/s, so the three can never be confused.
 
 Run: launch_scripts/vm/pytest-vcan tests/test_vcan_canutils.py -q   (or on a host with vcan0).
+BTMS_KEEP_RUN=DIR copies the run folder (bus.log, plant.csv, node logs, summaries) to DIR.
 """
 from __future__ import annotations
 
@@ -26,8 +27,8 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
-import statistics
 import subprocess
 import sys
 import threading
@@ -53,7 +54,7 @@ INJECTED_FAN_MPS = 77.77          # no ECU command, no safe value: any trace of 
 CLEAN_END_S = 10.0                # plant time of the clean phase (10 commands, 100 PLANT_STATUS)
 CYCLE_TOLERANCE = 0.05            # median cycle vs DBC cycle / real-time factor, relative
 START_TIMEOUT_S = 240.0           # a node's python start in the guest (~10-20 s measured)
-CANGEN_GAP_MS, CANGEN_FRAMES = 4, 250
+CANGEN_GAP_MS, CANGEN_FRAMES = 10, 150     # 100 frames/s: each costs the guest's nodes ~5 ms of python
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -274,6 +275,8 @@ def run(tmp_path_factory) -> RigRun:
         procs.stop_all()
         notifier.stop()
         tap_bus.shutdown()
+        if os.environ.get("BTMS_KEEP_RUN"):            # e.g. a folder in the project, to read after a VM run
+            shutil.copytree(out, os.environ["BTMS_KEEP_RUN"], dirs_exist_ok=True)
     r.rc["ecu"] = procs.procs["ecu"].returncode
     assert r.rc["plant"] == 0, f"plant exit {r.rc['plant']}:\n{tail(out / 'plant.log')}"
     r.log = list(can.LogReader(str(out / "bus.log")))
@@ -285,6 +288,16 @@ def run(tmp_path_factory) -> RigRun:
           f"plant {ps['steps']} steps at {rtf:g}x: overruns {ps['overruns']}, lateness p50/p99/max "
           f"{ps['lateness_p50_ms']:.2f}/{ps['lateness_p99_ms']:.2f}/{ps['lateness_max_ms']:.2f} ms; "
           f"{len(r.log)} frames logged by candump")
+    marks = [("clean_end", "clean run"), ("cangen_start", "cansend"), ("cangen_end", "cangen"), ("kill", "settle"),
+             (math.inf, "kill")]
+    diag = [(m.timestamp, DIAG.decode(m.data)) for m in r.frames(DIAG) if m.data[7] == e2e_crc(DIAG.frame_id, m.data)]
+    total, parts = 0, []
+    for key, label in marks:
+        upto = r.marks.get(key, key) if isinstance(key, str) else key
+        seen = [d["PlantOverruns"] for t, d in diag if t < upto]
+        parts.append(f"{label} {seen[-1] - total if seen else 0}")
+        total = seen[-1] if seen else total
+    print("[canutils] plant overruns by phase (PLANT_DIAG): " + ", ".join(parts))
     return r
 
 
@@ -388,7 +401,7 @@ def test_cansend_wrong_crc_and_stalled_counter_are_rejected_and_change_nothing(r
 
 
 def test_cangen_random_traffic_no_crash_and_no_random_command_accepted(run):
-    """2 x 250 cangen frames (random ID/DLC/data, then random data on 0x100) against the running
+    """2 x 150 cangen frames (random ID/DLC/data, then random data on 0x100) against the running
     nodes: both processes survive and the ECU's commands keep being applied; the plant accepted
     and rejected exactly the command frames the contract's rule accepts and rejects in the logged
     stream (its counts by reason equal a replay of candump's log), and the applied fan only ever
@@ -447,9 +460,13 @@ def test_kill_9_of_the_ecu_safe_fan_within_3_command_cycles(run):
     kill_to_safe = (t_safe - t_kill) * r.rtf
     last_to_safe = (t_safe - t_last) * r.rtf
     timeout = 3 * r.cmd_cycle_s
-    late_max_s = r.plant_summary["lateness_max_ms"] / 1e3 * r.rtf
+    rows = np.genfromtxt(r.out / "plant.csv", delimiter=",", names=True)
+    p_last, p_safe = r.plant_time(t_last), first["PlantTime"]
+    near = (rows["time_s"] >= p_last - 0.2) & (rows["time_s"] <= p_safe + 0.2)
+    late_max_s = float(np.nanmax(rows["lateness_max_ms"][near])) / 1e3 * r.rtf    # plant seconds
     print(f"[canutils] kill -> safe fan {kill_to_safe:.3f} s plant time, last command -> safe {last_to_safe:.3f} s "
-          f"(timeout {timeout:g} s, plant step {r.step_s:g} s)")
+          f"(timeout {timeout:g} s, plant step {r.step_s:g} s, "
+          f"step lateness there up to {late_max_s * 1e3 / r.rtf:.1f} ms)")
     assert kill_to_safe <= timeout
     assert timeout - 1e-4 <= last_to_safe <= timeout + r.step_s + late_max_s + 0.02
     assert all(v["SafeFanActive"] and v["FanVelocityApplied"] == pytest.approx(r.safe_fan_mps)
