@@ -122,15 +122,15 @@ class RigRun:
     rc: dict = field(default_factory=dict)
     log: list = field(default_factory=list)             # can.Message from candump's log
     plant_summary: dict = field(default_factory=dict)
-    ecu_summary: dict = field(default_factory=dict)
 
     def frames(self, message, t0: float = -math.inf, t1: float = math.inf) -> list[can.Message]:
         return [m for m in self.log if m.arbitration_id == message.frame_id and t0 <= m.timestamp < t1]
 
     def statuses(self, t0: float = -math.inf, t1: float = math.inf) -> list[tuple[float, dict]]:
-        """Genuine PLANT_STATUS frames from the log (cangen's on 0x111 fail the CRC check)."""
+        """The plant's PLANT_STATUS frames from the log (not cangen's: those are known byte for byte)."""
+        foreign = {d for i, d in self.cangen if i == STATUS.frame_id}
         return [(m.timestamp, STATUS.decode(m.data, decode_choices=False)) for m in self.frames(STATUS, t0, t1)
-                if len(m.data) == 8 and m.data[7] == e2e_crc(STATUS.frame_id, m.data)]
+                if bytes(m.data) not in foreign]
 
     def plant_time(self, wall: float) -> float:
         """Plant time at a wall instant, interpolated on the PLANT_STATUS stream."""
@@ -143,11 +143,13 @@ class Processes:
 
     def __init__(self):
         self.procs: dict[str, subprocess.Popen] = {}
+        self.files: list = []
 
-    def start(self, name: str, cmd: list[str], log: Path, **kw) -> subprocess.Popen:
-        fh = log.open("w")
-        self.procs[name] = subprocess.Popen(cmd, cwd=str(ROOT), stdin=subprocess.DEVNULL, stdout=kw.pop("stdout", fh),
-                                            stderr=fh, **kw)
+    def start(self, name: str, cmd: list[str], log: Path, stdout: Path | None = None) -> subprocess.Popen:
+        err = log.open("w")
+        out = stdout.open("w") if stdout else err
+        self.files += [err, out]
+        self.procs[name] = subprocess.Popen(cmd, cwd=str(ROOT), stdin=subprocess.DEVNULL, stdout=out, stderr=err)
         return self.procs[name]
 
     def stop(self, name: str, timeout_s: float = 60.0) -> int | None:
@@ -166,6 +168,8 @@ class Processes:
     def stop_all(self) -> None:
         for name in list(self.procs):
             self.stop(name, 10.0)
+        for fh in self.files:
+            fh.close()
 
 
 def wait_for(cond, timeout_s: float, what: str, procs: Processes, out: Path, must_live=("plant", "ecu")):
@@ -211,7 +215,7 @@ def run(tmp_path_factory) -> RigRun:
     procs = Processes()
     py = sys.executable
     try:
-        procs.start("candump", ["candump", "-L", channel], out / "candump.err", stdout=(out / "bus.log").open("w"))
+        procs.start("candump", ["candump", "-L", channel], out / "candump.err", stdout=out / "bus.log")
         procs.start("ecu", [py, "-m", "ecu_ctrl.node", str(SCENARIO), "--out", str(out)], out / "ecu.log")
         t0 = time.time()
         wait_for(lambda: (out / "ecu.ready").exists(), START_TIMEOUT_S, "the ECU's ecu.ready", procs, out, ("ecu",))
@@ -281,8 +285,6 @@ def run(tmp_path_factory) -> RigRun:
     assert r.rc["plant"] == 0, f"plant exit {r.rc['plant']}:\n{tail(out / 'plant.log')}"
     r.log = list(can.LogReader(str(out / "bus.log")))
     r.plant_summary = json.loads((out / "plant_summary.json").read_text())
-    ecu_summary = out / "ecu_summary.json"            # a killed ECU writes none
-    r.ecu_summary = json.loads(ecu_summary.read_text()) if ecu_summary.exists() else {}
     ps = r.plant_summary
     print(f"[canutils] ECU start {r.marks['ecu_start_s']:.1f} s, plant start {r.marks['plant_start_s']:.1f} s; "
           f"plant {ps['steps']} steps at {rtf:g}x: overruns {ps['overruns']}, lateness p50/p99/max "
@@ -290,7 +292,8 @@ def run(tmp_path_factory) -> RigRun:
           f"{len(r.log)} frames logged by candump")
     marks = [("clean_end", "clean run"), ("cangen_start", "cansend"), ("cangen_end", "cangen"), ("kill", "settle"),
              (math.inf, "kill")]
-    diag = [(m.timestamp, DIAG.decode(m.data)) for m in r.frames(DIAG) if m.data[7] == e2e_crc(DIAG.frame_id, m.data)]
+    foreign = {d for i, d in r.cangen if i == DIAG.frame_id}
+    diag = [(m.timestamp, DIAG.decode(m.data)) for m in r.frames(DIAG) if bytes(m.data) not in foreign]
     total, parts = 0, []
     for key, label in marks:
         upto = r.marks.get(key, key) if isinstance(key, str) else key
@@ -435,7 +438,7 @@ def test_cangen_random_traffic_no_crash_and_no_random_command_accepted(run):
     stamps = [m.timestamp for m, _ in accepted if m.timestamp < r.marks["kill"]]
     if max(np.diff(stamps)) < 3 * r.cmd_cycle_s / r.rtf * 0.95:
         assert not any(v["SafeFanActive"] for t, v in before_kill if t > first_cmd)
-    # the plant kept running through it: its clock advanced on schedule after the flood
+    # the plant kept running through it: its clock advanced by 3+ command cycles after the flood
     after = r.statuses(r.marks["cangen_end"], r.marks["kill"])
     assert after and after[-1][1]["PlantTime"] - after[0][1]["PlantTime"] >= 3 * r.cmd_cycle_s
 
