@@ -227,6 +227,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     if scn.rig.interface == "virtual":
         raise ConfigError(f"{scn.source}: rig.interface virtual connects threads of one process only; "
                           f"use --in-process, or socketcan/a real CAN interface for two processes")
+    open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any process starts
     py, env = sys.executable, _python_env()
     ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
     plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out), "--command-cycle"]
@@ -569,7 +570,9 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_hil_{scn.name}"
         out.mkdir(parents=True, exist_ok=True)
         if args.prepare:
-            print(trip_prediction(scn, out))
+            path = trip_prediction(scn, out)
+            open_bus(scn.rig).shutdown()          # a missing bus is reported before anything starts
+            print(path)
             return 0
         if args.record_bus:
             return record_bus(scn, out)

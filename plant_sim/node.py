@@ -135,7 +135,12 @@ def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
 # ------------------------------------------------------------------------- records
 
 class _CsvRows:
-    """CSV rows flushed one by one (an interrupted run keeps what it recorded)."""
+    """CSV rows, flushed at least every ``FLUSH_S`` wall seconds and on close (SIGINT/SIGTERM
+    close it): a stopped run keeps every row, a killed one all but the last second.  Not every
+    row: on a slow file system (the VM's shared folder) a flush per row costs the loop its
+    deadlines."""
+
+    FLUSH_S = 1.0
 
     def __init__(self, path: Path, columns):
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,11 +148,15 @@ class _CsvRows:
         self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
         self._w.writeheader()
         self._fh.flush()
+        self._flushed = time.monotonic()
 
     def write(self, row: dict) -> None:
         self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
                           for k, v in row.items()})
-        self._fh.flush()
+        now = time.monotonic()
+        if now - self._flushed >= self.FLUSH_S:
+            self._fh.flush()
+            self._flushed = now
 
     def close(self) -> None:
         self._fh.close()

@@ -4,7 +4,9 @@ Marked ``vcan``: not selected on hosts without vcan (``-m "not vcan"``); run it 
 ``launch_scripts/vm/pytest-vcan tests/test_rig_vcan.py`` (directly where the kernel has vcan,
 else inside the qemu guest of launch_scripts/vcan-vm).  Python in the guest is ~20x slower than
 on the host and has one vCPU for plant, ECU and recorder, so the scenarios here run the plant at
-a 0.1 s step and 2x real time (a 50 ms wall step); the timing bounds are in plant time.
+a 0.1 s step in real time (one 100 ms wall step per frame period: each step packs and sends six
+frames, about 20 ms of the guest's CPU, plus the ECU and the recorder receiving them); the timing
+bounds are in plant time.
 """
 from __future__ import annotations
 
@@ -21,11 +23,11 @@ import pytest
 
 from dbc import Packer, check_log, load_database
 
-pytestmark = pytest.mark.vcan
+pytestmark = [pytest.mark.vcan, pytest.mark.slow]   # the guest is ~20x slower: minutes
 
 ROOT = Path(__file__).resolve().parents[1]
 DB = load_database()
-RTF = 2.0
+RTF = 1.0
 START_TIMEOUT_S = 240.0          # process start-up (imports) in the guest
 
 

@@ -31,7 +31,7 @@ from plant_sim.node import PlantNode, PlantNodeScenario, build_node
 
 ROOT = Path(__file__).resolve().parents[1]
 DB = load_database()
-RTF = 20.0            # 10 ms plant step -> 0.5 ms wall step
+RTF = 10.0            # 10 ms plant step -> 1 ms wall step; 3 frame cycles = 30 ms of wall time
 
 
 def write_scenario(tmp_path: Path, name: str = "rig", *, duration_s: float = 40.0, initial_temp_c: float = 35.5,
@@ -370,9 +370,11 @@ def test_ecu_rejects_corrupt_measurements_and_withholds_the_command(tmp_path, ri
     cmd_frames = rig.tap.decoded("ECU_FAN_COMMAND")
     cmds = sorted(int(v["ControlStep"]) for _, v in cmd_frames)
     assert cmds == [0, 1, 3, 4]             # at t = 2 s the last valid measurement was from t = 1.4 s
-    first, last = cmd_frames[0][0], cmd_frames[-1][0]
-    between = [v for ts, v in rig.tap.decoded("ECU_STATUS") if first < ts < last]
-    assert [v["MeasTimeoutActive"] for v in between] == [0, 0, 1, 0]     # steps 0, 1, 2, 3
+    status = rig.tap.decoded("ECU_STATUS")
+    for ts_cmd, _ in cmd_frames:            # the status sent with each command: inputs were fine
+        assert next(v for ts, v in status if ts > ts_cmd)["MeasTimeoutActive"] == 0
+    ts_cmd1, ts_cmd3 = cmd_frames[1][0], cmd_frames[2][0]
+    assert any(v["MeasTimeoutActive"] == 1 for ts, v in status if ts_cmd1 < ts < ts_cmd3)   # step 2
     diag = [v for _, v in rig.tap.decoded("ECU_DIAG")]
     # the sender's counter ran on under the corrupt frames, so the first good frame after them
     # skips 14 counts and is rejected too (the receiver resynchronises on it)
@@ -404,7 +406,7 @@ def test_node_without_bus_says_how_to_create_it_and_exits_2(tmp_path, module):
 @pytest.mark.parametrize("module", ["plant_sim.node", "ecu_ctrl.node"])
 def test_node_with_bad_scenario_names_the_key_and_exits_2(tmp_path, module):
     scn = write_scenario(tmp_path)
-    scn.write_text(scn.read_text().replace("realtime_factor: 20.0", "realtime_factor: 5000"))
+    scn.write_text(scn.read_text().replace(f"realtime_factor: {RTF}", "realtime_factor: 5000"))
     proc = _run(["-m", module, str(scn)])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "rig.realtime_factor" in proc.stderr and "0.1 .. 1000.0" in proc.stderr
