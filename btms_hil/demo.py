@@ -1,7 +1,7 @@
 """The README's main job: a short HIL demo on the embedded defaults, ending with its report.
 
 Plant and ECU run as two OS processes on SocketCAN ``vcan0`` (packaged scenario
-``demo``: the first 300 s of UDDS, NMPC with the fast solver, 10x real time).  Where
+``demo``: the first 120 s of UDDS in real time, NMPC with the fast solver).  Where
 this kernel has no vcan, the same two processes run inside the throw-away VM
 (``launch_scripts/vcan-vm``) and the report is written on the host afterwards; where
 neither is possible, both nodes run as threads on python-can's ``virtual`` bus and
@@ -23,6 +23,17 @@ def _run(cmd: list[str]) -> int:
     return subprocess.call(cmd, cwd=ROOT)
 
 
+def _prebuild_fast_nmpc() -> None:
+    """Compile the fast NMPC's C kernel on the host (the guest sees the host's cache read-only
+    and would otherwise compile it under emulation, ~20x slower, at every boot)."""
+    try:
+        from ecu_ctrl._fastnmpc import build
+
+        build()
+    except Exception as exc:  # the pure-Python fallback still works; say why it is slower
+        print(f"demo: fast NMPC C kernel not built ({exc}); the ECU uses the pure-Python kernel", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="btms demo", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "btms_hil" / "scenarios" / "demo.yaml"))
@@ -42,9 +53,14 @@ def main(argv=None) -> int:
         print("demo: plant and ECU as two processes on this host's SocketCAN vcan0", flush=True)
         rc = _run([str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)])
     elif mode == "vm":
+        if ROOT not in out.resolve().parents:
+            print(f"demo: the run folder must be inside the project ({ROOT}): the VM shares only that "
+                  f"folder read-write, got {out}", file=sys.stderr)
+            return 2
         print("demo: this kernel has no CAN; plant and ECU run as two processes on a real vcan0 inside "
               "a throw-away qemu VM (launch_scripts/vcan-vm), the report is written here afterwards", flush=True)
         rc = _run(["bash", str(SCRIPTS / "vm" / "setup.sh")])
+        _prebuild_fast_nmpc()
         if rc == 0:
             env_cmd = ["env", "BTMS_HIL_SKIP_REPORT=1", str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)]
             rc = _run([str(SCRIPTS / "vcan-vm"), "--timeout", "900", "--", *env_cmd])
