@@ -74,10 +74,8 @@ def main(argv=None) -> int:
               "virtual bus (not a real CAN interface)", flush=True)
         rc = _run(hil + ["--in-process"])
     report = out / "summary.txt"
-    if rc == 0 and report.exists():
-        print()
-        print(report.read_text())
-        print(f"demo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png)")
+    if rc == 0 and report.exists():   # the report's table was printed above by btms_hil.hil
+        print(f"\ndemo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png)")
     return rc
 
 
