@@ -61,3 +61,26 @@ def test_ev_nmpc_reaches_the_reference_with_less_energy_and_more_soc_than_pid():
         assert s["final_temp_c"] >= 24.9
     assert nmpc["tempering_energy_wh"] < pid["tempering_energy_wh"]
     assert nmpc["final_soc"] > pid["final_soc"]
+
+
+def test_calgary_vancouver_nmpc_tracks_more_smoothly_and_dp_shows_8mps_suffices():
+    """Figures 5.4-5.5 and 5.20 on the first two hours of the route (Calgary -> Rockies climbs).
+
+    With our charge-sustaining powertrain the route heats the module far less than in the thesis
+    (the rule-based fan never lets it pass ~35 degC, so Figure 5.2's excursion above 40 degC does
+    not occur); what holds is the comparison: NMPC tracks the reference with a smaller and
+    smoother error than the thermostat, and DP with a third of the fan (8 m/s) keeps 40 degC."""
+    two_hours = 7200.0
+    rb = run_mil(replace(load_scenario("calgary_vancouver_rule_based"), duration_s=two_hours), None, progress=False)
+    nmpc = run_mil(replace(load_scenario("calgary_vancouver_nmpc"), duration_s=two_hours,
+                           controller={**load_scenario("calgary_vancouver_nmpc").controller, "horizon": 200}),
+                   None, progress=False)
+    for res in (rb, nmpc):
+        assert res.summary["time_above_limit_s"] == 0
+    assert nmpc.summary["rms_tracking_error_k"] < 0.5 * rb.summary["rms_tracking_error_k"]
+    dtemp = lambda r: np.abs(np.diff(r.record.column("module_temp_c"))).max()  # noqa: E731
+    assert dtemp(nmpc) <= dtemp(rb)
+    dp8 = run_mil(replace(load_scenario("calgary_vancouver_rule_based"), duration_s=two_hours,
+                          controller={"type": "dp", "v_max_mps": 8.0, "lam": 1.0, "gam": 0.01}), None, progress=False)
+    assert dp8.summary["peak_temp_c"] < 40.0
+    assert np.max(dp8.record.column("fan_velocity_mps")) <= 8.0
