@@ -19,7 +19,8 @@ from ecu_ctrl.control_model import ControlModelParams
 from ecu_ctrl.controller import Command, Measurement
 from ecu_ctrl.cost import closed_loop_cost
 from ecu_ctrl.nmpc_config import NmpcConfig
-from plant_sim.drive_cycles import DriveCycle
+from btms_schema import ConfigError
+from plant_sim.drive_cycles import DriveCycle, DriveCycleError, scenario_cycle
 from plant_sim.plant import build_plant
 
 from .progress import Progress
@@ -29,15 +30,10 @@ from .scenario import Scenario
 
 def load_cycle(scn: Scenario) -> DriveCycle:
     """The scenario's drive cycle (built-in name or CSV relative to the scenario), truncated."""
-    name = scn.cycle
-    path = scn.resolve(name)
-    cycle = DriveCycle.load(str(path) if path.suffix == ".csv" else name)
-    if scn.duration_s and scn.duration_s < cycle.duration_s:
-        keep = cycle.time_s <= scn.duration_s
-        cycle = cycle._replace(name=f"{cycle.name}[0:{scn.duration_s:g}s]", time_s=cycle.time_s[keep],
-                               speed_mps=cycle.speed_mps[keep], grade_rad=cycle.grade_rad[keep],
-                               key_off=cycle.key_off[keep])
-    return cycle
+    try:
+        return scenario_cycle(scn.cycle, scn.base_dir, scn.duration_s)
+    except DriveCycleError as exc:
+        raise ConfigError(f"{scn.source}: cycle: {exc}") from None
 
 
 def control_model_params(scn: Scenario) -> ControlModelParams:

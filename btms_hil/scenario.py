@@ -34,8 +34,8 @@ class Scenario:
     controller: dict = spec(default_factory=lambda: {"type": "rule_based"})
     rig: BusConfig = spec(default_factory=BusConfig)
     control_model: str = spec("", doc="YAML of identified control-model parameters ('' = thesis eq. 3.21)")
-    source: str = field(default="<defaults>", compare=False)   # file it came from (not a YAML key)
-    base_dir: str = field(default=".", compare=False)
+    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})  # not YAML keys:
+    base_dir: str = field(default=".", compare=False, metadata={"internal": True})         # where it came from
 
     def check(self) -> None:
         if self.platform == "ev" and self.plant.model != "ev":
@@ -77,4 +77,5 @@ def validate_controller(scn: Scenario) -> None:
 
 
 def packaged_scenarios() -> list[Path]:
-    return sorted(PACKAGED_DIR.glob("*.yaml"))
+    """The packaged scenario files (control_model*.yaml beside them are ECU parameter files)."""
+    return sorted(p for p in PACKAGED_DIR.glob("*.yaml") if not p.name.startswith("control_model"))

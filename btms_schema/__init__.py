@@ -116,7 +116,7 @@ def from_mapping(cls, data: dict, where: str):
     """Build dataclass ``cls`` from ``data``; ``where`` prefixes errors ('file.yaml: plant')."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and not f.metadata.get("internal")}
     hints = typing.get_type_hints(cls)
     for key in data:
         if key not in fields:

@@ -180,6 +180,15 @@ class DriveCycle:
         kw.update(changes)
         return DriveCycle(**kw)
 
+    def truncated(self, duration_s: float) -> "DriveCycle":
+        """The first ``duration_s`` seconds (the whole cycle if it is shorter or 0)."""
+        if not duration_s or duration_s >= self.duration_s:
+            return self
+        keep = self.time_s <= duration_s
+        return self._replace(name=f"{self.name}[0:{duration_s:g}s]", time_s=self.time_s[keep],
+                             speed_mps=self.speed_mps[keep], grade_rad=self.grade_rad[keep],
+                             key_off=self.key_off[keep])
+
     def repeat(self, n: int) -> "DriveCycle":
         """The cycle n times back to back with continuous time.
 
@@ -338,3 +347,12 @@ def calgary_vancouver(cruise_mps: float = 25.0, accel_mps2: float = 1.0) -> Driv
     return route_cycle(d, z, cruise_mps=cruise_mps, accel_mps2=accel_mps2, name="calgary_vancouver",
                        source="data/route/calgary_vancouver_profile.csv (reconstructed profile) "
                               f"at {cruise_mps} m/s, ramps {accel_mps2} m/s^2")
+
+
+def scenario_cycle(cycle: str, base_dir: str | Path = ".", duration_s: float = 0.0) -> DriveCycle:
+    """A scenario's ``cycle:`` (built-in name, or a CSV path relative to the scenario's folder),
+    truncated to its ``duration_s`` - the one rule the plant node and the MIL runner share."""
+    path = Path(cycle)
+    if path.suffix == ".csv" and not path.is_absolute():
+        path = Path(base_dir) / path
+    return DriveCycle.load(str(path) if path.suffix == ".csv" else cycle).truncated(duration_s)

@@ -50,7 +50,7 @@ from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_rang
 from dbc.bus import EXIT_NO_BUS, BusConfig, BusUnavailable, open_bus
 
 from .config import PlantConfig
-from .drive_cycles import DriveCycle, DriveCycleError
+from .drive_cycles import DriveCycle, DriveCycleError, scenario_cycle
 from .plant import build_plant
 
 COMMAND = "ECU_FAN_COMMAND"
@@ -117,19 +117,10 @@ def load_plant_scenario(path: str | Path) -> PlantNodeScenario:
 
 def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
     """The scenario's drive cycle, truncated to duration_s (as the MIL runner does)."""
-    path = Path(scn.cycle)
-    if path.suffix == ".csv" and not path.is_absolute():
-        path = Path(scn.base_dir) / path
     try:
-        cycle = DriveCycle.load(str(path) if path.suffix == ".csv" else scn.cycle)
+        return scenario_cycle(scn.cycle, scn.base_dir, scn.duration_s)
     except DriveCycleError as exc:
         raise ConfigError(f"cycle: {exc}") from None
-    if scn.duration_s and scn.duration_s < cycle.duration_s:
-        keep = cycle.time_s <= scn.duration_s
-        cycle = cycle._replace(name=f"{cycle.name}[0:{scn.duration_s:g}s]", time_s=cycle.time_s[keep],
-                               speed_mps=cycle.speed_mps[keep], grade_rad=cycle.grade_rad[keep],
-                               key_off=cycle.key_off[keep])
-    return cycle
 
 
 # ------------------------------------------------------------------------- records
