@@ -506,6 +506,8 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
         ("rejected frames: commands at the plant / plant frames at the ECU",
          f"{s_hil['cmd_rejects']} / {s_hil['meas_rejects']}"),
         ("plant steps on the safe fan", f"{s_hil['safe_fan_steps']}"),
+        ("host load average (1 min)", run.get("host_load", f"{os.getloadavg()[0]:.1f} at report time "
+                                                            f"({os.cpu_count()} CPUs)")),
         ("bus log", f"{log.frames} frames, " + ("all valid, cycle times as the DBC says" if log.ok
                                                  else "; ".join(log.problems()))),
     ]
@@ -547,7 +549,9 @@ def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progres
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trip_csv = trip_prediction(scn, out)
+    load0 = os.getloadavg()[0]
     run = (run_in_process if in_process else run_processes)(scn, out, trip_csv, progress=progress)
+    run["host_load"] = f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
     mil_res = run_mil(scn, out / "mil", progress=progress)
     return HilResult(out, write_report(scn, out, mil_res, run))
 
