@@ -287,8 +287,9 @@ def main(argv=None) -> int:
         return {10: 300, 20: 300, 50: 300, 200: 120, 400: 60}.get(n, 60)
 
     currents, source = load_currents()
-    print(f"# NMPC benchmark  ({platform.processor() or platform.machine()}, {platform.python_version()}, "
-          f"numpy {np.__version__})")
+    print(f"# NMPC benchmark  ({platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+          f"python {platform.python_version()}, numpy {np.__version__}); load average at start "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(f"# currents: {source}; UDDS rms {np.sqrt(np.mean(currents['udds'] ** 2)):.1f} A, "
           f"4xUS06 rms {np.sqrt(np.mean(currents['us06x4'] ** 2)):.1f} A")
     print(f"# lambda 10, gamma 0.001, T_ref 25, X = [25, 40] soft (rho 1e4), T_act 25, eps 0.1 m/s, "
@@ -389,7 +390,9 @@ def main(argv=None) -> int:
         print(line)
     for line in dp_lines:
         print(line)
-    print(f"# total benchmark wall time {time.perf_counter() - t_all:.0f} s")
+    print(f"# total benchmark wall time {time.perf_counter() - t_all:.0f} s; load average at the end "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} (other processes on the machine inflate wall-clock "
+          f"percentiles; cpu_p99 is the step's thread CPU time)")
     return 0
 
 

@@ -52,7 +52,7 @@ Solvers (``cfg.solver``)
            step whose plan costs more than the shifted previous plan (one undamped
            Newton step across the soft bound's kink at 40 degC can make it much worse)
            is replaced by a converged solve and a re-initialisation (counted).  Without
-           the first the closed loop can cost 2x the converged one (UDDS, gamma 1, N_p 20),
+           the first the closed loop can cost 2-3x the converged one (UDDS, gamma 1, N_p 20),
            without the second still +9 % (N_p 50); with both it stays within 0.1 % on
            the benchmark's scenarios, but it re-initialises on up to ~40 % of the samples
            there, so it is never cheaper than ``fast``.  The benchmark reports both.
