@@ -14,6 +14,8 @@ matters there).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .nmpc_config import NmpcConfig
@@ -52,6 +54,25 @@ def casadi_stage_cost(temp, velocity, cfg: NmpcConfig):
         raise ValueError(f"nmpc.cost = {cfg.cost!r} is out of range (allowed: tracking | adaptive)")
     pen = ca.fmax(0, temp - cfg.temp_max_c) ** 2 + ca.fmax(0, cfg.temp_min_c - temp) ** 2
     return track + cfg.gam * velocity ** 2 + cfg.soft_bound_weight * pen
+
+
+def casadi_stage_residuals(temp, velocity, cfg: NmpcConfig) -> list:
+    """Residuals r with sum(r_i^2) = l (CasADi), for a Gauss-Newton Hessian: every term of
+    l is a square -- for the adaptive cost (a + b e^{T - T_ref}) T^2 = (sqrt(a + b e^{...}) T)^2,
+    which needs a, b >= 0."""
+    import casadi as ca
+
+    if cfg.cost == "tracking":
+        track = ca.sqrt(cfg.lam) * (temp - cfg.temp_ref_c)
+    elif cfg.cost == "adaptive":
+        if cfg.adaptive_a < 0 or cfg.adaptive_b < 0:
+            raise ValueError("Gauss-Newton residuals need adaptive_a >= 0 and adaptive_b >= 0")
+        track = ca.sqrt(cfg.adaptive_a + cfg.adaptive_b * ca.exp(temp - cfg.temp_ref_c)) * temp
+    else:
+        raise ValueError(f"nmpc.cost = {cfg.cost!r} is out of range (allowed: tracking | adaptive)")
+    rho = math.sqrt(cfg.soft_bound_weight)
+    return [track, math.sqrt(cfg.gam) * velocity, rho * ca.fmax(0, temp - cfg.temp_max_c),
+            rho * ca.fmax(0, cfg.temp_min_c - temp)]
 
 
 def closed_loop_cost(temp_c_next_array, velocity_array, cfg: NmpcConfig) -> float:

@@ -182,6 +182,10 @@ class EvNmpc(Controller):
                 t, s = xt[j], xs[j]
             x, g = ca.vertcat(u, xt, xs), ca.vertcat(*gs)
         plugin, opts = solver_options(cfg.solver, cfg.max_iter, cfg.tol, cfg.shooting)
+        if cfg.solver == "sqp" and cfg.shooting == "single":
+            # -gam*SOC is not a squared residual (no Gauss-Newton as in the PHEV Nmpc):
+            # limited-memory BFGS keeps the dense QP convex
+            opts = {**opts, "hessian_approximation": "limited-memory"}
         self._solver = ca.nlpsol("ev_nmpc", plugin, {"x": x, "p": par, "f": J, "g": g}, opts)
         self._nx, self._ng = x.shape[0], g.shape[0]
         self._lbx = np.concatenate([np.zeros(nc), np.full(self._nx - nc, -np.inf)])

@@ -30,7 +30,7 @@ import numpy as np
 
 from .control_model import ControlModelParams, casadi_temp_rate, step_euler
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
-from .cost import casadi_stage_cost, stage_cost
+from .cost import casadi_stage_cost, casadi_stage_residuals, stage_cost
 from .nmpc_config import NmpcConfig
 
 
@@ -115,22 +115,24 @@ def map_status(stats: dict, g_violation: float = np.inf, tol_pr: float = 1e-8) -
 def solver_options(solver: str, max_iter: int, tol: float, shooting: str = "single") -> tuple[str, dict]:
     """nlpsol plugin name and quiet options for 'ipopt' or 'sqp' (shared with the EV NMPC).
 
-    SQP is CasADi's ``sqpmethod`` (exact Hessian, line search) with a QP solver that is in
-    the pip wheel and needs no licence, chosen per structure after trying qpoases, qrqp,
-    daqp, osqp on these problems:
-      single shooting   -> ``daqp`` (dense active set; the condensed QP is dense) with a
-                           limited-memory BFGS Hessian (positive definite by
-                           construction; the exact dense Hessian made definite by
-                           ``regularize`` -- a Gershgorin shift -- over-damps the step and
-                           converged only linearly, hitting max_iter near the soft bound);
-      multiple shooting -> ``qrqp`` (sparse active set; banded KKT) with ``eigen-clip``
-                           (the Lagrangian Hessian is block diagonal, so clipping its
-                           eigenvalues is cheap and exact per block).
-    The convexification is needed because the log-mean-temperature term makes the
+    SQP is CasADi's ``sqpmethod`` (line search on the l1 merit function) with a QP solver
+    that is in the pip wheel and needs no licence, chosen per structure after trying
+    qpoases, qrqp, daqp and osqp on these problems:
+      single shooting   -> ``daqp`` (dense active set; the condensed QP is dense) with the
+                           Gauss-Newton Hessian that ``Nmpc`` passes as ``hess_lag``
+                           (positive definite by construction).  Tried and rejected: the
+                           exact Hessian made definite by ``regularize`` (a Gershgorin
+                           shift: over-damped steps, max_iter near the soft bound), by
+                           ``eigen-clip`` (NaN iterates on the dense 50 x 50 and larger
+                           Hessians), not at all (saddles: worse than IPOPT's optimum on
+                           11 % of cold starts at N = 50), limited-memory BFGS (27 % max_iter at
+                           N = 200), and qrqp on the dense QP (seconds per solve);
+      multiple shooting -> ``qrqp`` (sparse active set; banded KKT) with the exact Hessian
+                           and ``eigen-clip`` (the Lagrangian Hessian is block diagonal, so
+                           clipping its eigenvalues is cheap and exact per block).
+    The convexification is needed because the log-mean-temperature term makes the exact
     Hessian indefinite away from the optimum; at the (locally convex) optimum it is
-    inactive, so SQP converges to the same KKT point as IPOPT.  (daqp with eigen-clip on
-    the dense Hessian and qrqp on the dense QP were tried: NaN iterates / seconds per
-    solve at N = 200.)
+    inactive, so SQP converges to the same KKT point as IPOPT.
     """
     if solver == "ipopt":
         return "ipopt", {
@@ -148,8 +150,7 @@ def solver_options(solver: str, max_iter: int, tol: float, shooting: str = "sing
         }
         if shooting == "single":
             return "sqpmethod", {**common, "qpsol": "daqp",
-                                 "qpsol_options": {"error_on_fail": False},
-                                 "hessian_approximation": "limited-memory"}
+                                 "qpsol_options": {"error_on_fail": False}}
         return "sqpmethod", {**common, "qpsol": "qrqp",
                              "qpsol_options": {"print_iter": False, "print_header": False,
                                                "print_info": False, "error_on_fail": False},
@@ -189,11 +190,14 @@ class Nmpc(Controller):
         temp0, t_in, cur = par[0], par[1], par[2:]
         u = ca.SX.sym("u", nc)
         J = 0
+        gauss_newton = cfg.solver == "sqp" and cfg.shooting == "single"
         if cfg.shooting == "single":
             temp = temp0
+            temps = []
             for j in range(n):
                 uj = u[min(j, nc - 1)]
                 temp = temp + dt * casadi_temp_rate(temp, uj, cur[j], t_in, p)
+                temps.append(temp)
                 J += casadi_stage_cost(temp, uj, cfg)
             x, g = u, ca.SX.zeros(0, 1)
         else:  # multiple shooting: states are decision variables, dynamics are constraints
@@ -207,12 +211,46 @@ class Nmpc(Controller):
                 prev = xs[j]
             x, g = ca.vertcat(u, xs), ca.vertcat(*gs)
         plugin, opts = solver_options(cfg.solver, cfg.max_iter, cfg.tol, cfg.shooting)
+        if gauss_newton:
+            opts = {**opts, "hess_lag": self._gauss_newton_hessian(ca.vertcat(*temps), u, par)}
         self._solver = ca.nlpsol("nmpc", plugin, {"x": x, "p": par, "f": J, "g": g}, opts)
         self._nx = x.shape[0]
         self._ng = g.shape[0]
         inf = np.inf
         self._lbx = np.concatenate([np.full(nc, cfg.v_min_mps), np.full(self._nx - nc, -inf)])
         self._ubx = np.concatenate([np.full(nc, cfg.v_max_mps), np.full(self._nx - nc, inf)])
+
+    def _gauss_newton_hessian(self, temps, u, par):
+        """Gauss-Newton Hessian of the single-shooting cost, H = 2 sigma J_r' J_r.
+
+        Every term of l is a squared residual of T_{j+1} alone or of u_j alone
+        (cost.casadi_stage_residuals), so J_r' J_r = J_T' diag(w) J_T + gam diag(n_i) with
+        J_T = dT/du (N x N_c), w_j = sum_i (dr_i/dT)^2 at T_{j+1} and n_i the number of
+        samples that use u_i (control horizon).  H is positive semidefinite (definite when
+        gam > 0), so SQP needs no convexification; it converges linearly where the exact
+        Hessian would converge quadratically, but never to a saddle: with the exact
+        Hessian and no convexification 16 of 150 random cold starts at N = 50 ended above
+        IPOPT's optimum, with Gauss-Newton none did.  J_T and w are SX; the product is
+        evaluated numerically (MX), which avoids O(N^3) symbolic nodes.
+        """
+        import casadi as ca
+
+        cfg = self.cfg
+        tsym = ca.SX.sym("T")
+        res_t = casadi_stage_residuals(tsym, 0.0, cfg)
+        w_of_t = ca.Function("w", [tsym], [sum(ca.gradient(r_i, tsym) ** 2 for r_i in res_t if
+                                               ca.depends_on(r_i, tsym))])
+        w = ca.vertcat(*[w_of_t(temps[j]) for j in range(temps.shape[0])])
+        parts = ca.Function("gn_parts", [u, par], [ca.jacobian(temps, u), w])
+        counts = np.array([sum(1 for j in range(cfg.horizon) if min(j, cfg.n_c - 1) == i)
+                           for i in range(cfg.n_c)], dtype=float)
+        xm, pm = ca.MX.sym("x", u.shape[0]), ca.MX.sym("p", par.shape[0])
+        sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 0, 1)
+        jt, wm = parts(xm, pm)
+        jt = ca.densify(jt)
+        h = ca.mtimes(jt.T, ca.repmat(wm, 1, u.shape[0]) * jt) + ca.diag(cfg.gam * counts)
+        return ca.Function("nlp_hess_l", [xm, pm, sigma, lam_g], [2 * sigma * h],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
 
     def reset(self) -> None:
         self._plan: np.ndarray | None = None      # last u_0..u_{Nc-1}
