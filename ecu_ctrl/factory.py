@@ -232,16 +232,13 @@ def make_controller(spec: dict, params: ControlModelParams | EvModelParams | Non
     ctype = s["type"]
     phev_params = params if isinstance(params, ControlModelParams) else ControlModelParams()
     ev_params = params if isinstance(params, EvModelParams) else EvModelParams()
-    provider = None
     try:
         ctrl = _build(ctype, s, phev_params, ev_params, preview_provider)
     except ControllerSpecError:
         raise
     except ValueError as exc:
         raise ControllerSpecError(f"controller ({ctype}): {exc}") from None
-    if ctype in ("nmpc", "ev_nmpc"):
-        provider = _provider(s, preview_provider)
-    ctrl.preview_provider = provider
+    ctrl.preview_provider = _provider(s, preview_provider) if ctype in ("nmpc", "ev_nmpc") else None
     if not hasattr(ctrl, "preview_samples"):
         ctrl.preview_samples = 0
     ctrl.spec = s
@@ -260,7 +257,8 @@ def _build(ctype: str, s: dict, phev: ControlModelParams, ev: EvModelParams, sou
         return RuleBasedController(s.get("on_temp_c", 35.0), s.get("off_temp_c", 33.0), v_max, sample_s)
     if ctype == "always_on":
         if "velocity_mps" in s and "v_max_mps" in s and s["velocity_mps"] != s["v_max_mps"]:
-            raise ControllerSpecError("controller (always_on): give velocity_mps or v_max_mps, not two different values")
+            raise ControllerSpecError("controller (always_on): give velocity_mps or v_max_mps, "
+                                      "not two different values")
         return AlwaysOnController(float(s.get("velocity_mps", v_max)), sample_s)
     if ctype == "pid":
         setpoint = float(s.get("setpoint_c", s.get("temp_ref_c", 25.0)))
