@@ -111,7 +111,13 @@ class _Thread(threading.Thread):
             self.error = exc
 
 
-def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True) -> dict:
+def _ecu_priority(rt_priority: int) -> int:
+    """The ECU one SCHED_FIFO level below the plant: the plant's deadlines come first."""
+    return max(rt_priority - 1, 1) if rt_priority else 0
+
+
+def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
+                   rt_priority: int = 0) -> dict:
     """Both nodes as threads on a private python-can ``virtual`` channel, plus the bus recorder."""
     import can
 
@@ -124,8 +130,10 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     writer = can.Logger(str(out / "bus.log"))
     recorder = can.Notifier(buses[2], [writer], timeout=0.05)
     ecu = EcuNode(buses[1], ctrl, fallback=fallback, platform=scn.platform, realtime_factor=rig.realtime_factor,
-                  timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False)
-    plant = build_node(pscn, buses[0], out_dir=out, command_cycle_s=ctrl.sample_s, keep_rows=False)
+                  timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
+                  rt_priority=_ecu_priority(rt_priority))
+    plant = build_node(pscn, buses[0], out_dir=out, command_cycle_s=ctrl.sample_s, keep_rows=False,
+                       rt_priority=rt_priority)
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)   # the plant thread must get the GIL within a fraction of its step
@@ -222,7 +230,8 @@ def _last_time_s(path: Path) -> float:
         return 0.0
 
 
-def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True) -> dict:
+def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
+                  rt_priority: int = 0) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable)."""
     if scn.rig.interface == "virtual":
         raise ConfigError(f"{scn.source}: rig.interface virtual connects threads of one process only; "
@@ -230,7 +239,11 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any process starts
     py, env = sys.executable, _python_env()
     ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
-    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out), "--command-cycle"]
+    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
+    if rt_priority:
+        ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
+        plant_cmd += ["--rt-priority", str(rt_priority)]
+    plant_cmd.append("--command-cycle")
     rec_cmd = [py, "-m", "btms_hil.hil", scn.source, "--out", str(out), "--record-bus"]
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: (out / f"{n}.log").open("w") for n in ("recorder", "ecu", "plant")}
@@ -506,6 +519,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
         ("rejected frames: commands at the plant / plant frames at the ECU",
          f"{s_hil['cmd_rejects']} / {s_hil['meas_rejects']}"),
         ("plant steps on the safe fan", f"{s_hil['safe_fan_steps']}"),
+        ("scheduling", run.get("rt_priority", "see the node logs")),
         ("host load average (1 min)", run.get("host_load", f"{os.getloadavg()[0]:.1f} at report time "
                                                             f"({os.cpu_count()} CPUs)")),
         ("bus log", f"{log.frames} frames, " + ("all valid, cycle times as the DBC says" if log.ok
@@ -544,13 +558,17 @@ class HilResult:
     report: dict = field(default_factory=dict)
 
 
-def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True) -> HilResult:
+def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True,
+            rt_priority: int = 0) -> HilResult:
     """The whole HIL experiment for one scenario; returns the report's numbers."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trip_csv = trip_prediction(scn, out)
     load0 = os.getloadavg()[0]
-    run = (run_in_process if in_process else run_processes)(scn, out, trip_csv, progress=progress)
+    run = (run_in_process if in_process else run_processes)(scn, out, trip_csv, progress=progress,
+                                                            rt_priority=rt_priority)
+    run["rt_priority"] = (f"SCHED_FIFO {rt_priority} (plant), {_ecu_priority(rt_priority)} (ECU)" if rt_priority
+                          else "normal (SCHED_OTHER)")
     run["host_load"] = f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
     mil_res = run_mil(scn, out / "mil", progress=progress)
     return HilResult(out, write_report(scn, out, mil_res, run))
@@ -563,6 +581,8 @@ def main(argv=None) -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="both nodes as threads on python-can's virtual bus (hosts without vcan0)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="plant loop under SCHED_FIFO priority N, the ECU at N-1 (1..99; root or CAP_SYS_NICE)")
     phase = ap.add_mutually_exclusive_group()
     phase.add_argument("--prepare", action="store_true", help="(run-hil) validate and write trip_prediction.csv")
     phase.add_argument("--record-bus", action="store_true", help="(run-hil) record bus.log until SIGINT")
@@ -584,7 +604,9 @@ def main(argv=None) -> int:
             run = {"mode": args.report, "bus": f"{scn.rig.interface}:{scn.rig.channel}"}
             write_report(scn, out, run_mil(scn, out / "mil", progress=not args.quiet), run)
             return 0
-        run_hil(scn, out, in_process=args.in_process, progress=not args.quiet)
+        if args.rt_priority and not 1 <= args.rt_priority <= 99:
+            raise ConfigError(f"--rt-priority {args.rt_priority} is out of range (allowed: 1..99)")
+        run_hil(scn, out, in_process=args.in_process, progress=not args.quiet, rt_priority=args.rt_priority)
         print(f"wrote {out}/report.md")
         return 0
     except ConfigError as exc:

@@ -44,6 +44,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import queue
 import signal
 import sys
@@ -134,6 +135,17 @@ def build_controllers(scn: EcuNodeScenario, trip_csv: str | Path | None):
     except (ControllerSpecError, ValueError, OSError) as exc:
         raise ConfigError(f"{scn.name}: controller: {exc}") from None
     return ctrl, fallback
+
+
+def set_realtime_priority(priority: int) -> None:
+    """Run the calling thread (and the threads it starts) under SCHED_FIFO ``priority``
+    (1..99), so that other processes on a loaded host cannot preempt the loop.  Needs root or
+    CAP_SYS_NICE; a request that cannot be met is an error, not a silent downgrade."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as exc:
+        raise ConfigError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc}); allowed 1..99 and "
+                          f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
 
 
 # ------------------------------------------------------------------------- records
@@ -241,7 +253,7 @@ class EcuNode:
     def __init__(self, bus: can.BusABC, controller, *, fallback=None, platform: str = "phev",
                  realtime_factor: float = 1.0, timeout_cycles: float = 3.0,
                  out_dir: str | Path | None = None, clock=time.time, db=None, keep_rows: bool = True,
-                 on_ready=None):
+                 on_ready=None, rt_priority: int = 0):
         if not (math.isfinite(realtime_factor) and realtime_factor > 0):
             raise ValueError(f"realtime_factor = {realtime_factor!r}: must be finite and > 0")
         self.bus, self.controller, self.fallback = bus, controller, fallback
@@ -256,6 +268,7 @@ class EcuNode:
         self.clock = clock
         self.out_dir = Path(out_dir) if out_dir else None
         self.keep_rows = keep_rows
+        self.rt_priority = int(rt_priority)          # 0: normal scheduling
         self.rows: list[dict] = []
         self.ready = threading.Event()
         self.on_ready = on_ready
@@ -290,6 +303,8 @@ class EcuNode:
     # -- loop
     def run(self, stop_event: threading.Event | None = None) -> EcuStats:
         stop = stop_event or threading.Event()
+        if self.rt_priority:
+            set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
         notifier = can.Notifier(self.bus, [self._receiver], timeout=0.05)
         writer = _CsvRows(self.out_dir / "ecu.csv", CSV_COLUMNS) if self.out_dir else None
         self._t0 = self.clock()
@@ -438,12 +453,16 @@ def main(argv=None) -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--trip-prediction", metavar="CSV",
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the loop under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
     ap.add_argument("--out", default=".", help="folder for ecu.csv, ecu_summary.json and ecu.ready (written "
                                                 "once the ECU is on the bus; it holds the controller's sample time in s)")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)
     try:
+        if args.rt_priority and not 1 <= args.rt_priority <= 99:
+            raise ConfigError(f"--rt-priority {args.rt_priority} is out of range (allowed: 1..99)")
         scn = load_ecu_scenario(args.scenario)
         ctrl, fallback = build_controllers(scn, args.trip_prediction)
         bus = open_bus(scn.rig)
@@ -461,14 +480,18 @@ def main(argv=None) -> int:
         try:
             node = EcuNode(bus, ctrl, fallback=fallback, platform=scn.platform,
                            realtime_factor=scn.rig.realtime_factor, timeout_cycles=scn.rig.command_timeout_cycles,
-                           out_dir=out, keep_rows=False,
+                           out_dir=out, keep_rows=False, rt_priority=args.rt_priority,
                            on_ready=lambda: ready_file.write_text(f"{float(ctrl.sample_s)!r}\n"))
         except ValueError as exc:
             print(f"ecu: {exc}", file=sys.stderr)
             return 2
         print(f"ecu: {ctrl.name} every {node.sample_s:g} s on {scn.rig.interface}:{scn.rig.channel} at "
               f"{node.rtf:g}x real time", file=sys.stderr, flush=True)
-        st = node.run(stop)
+        try:
+            st = node.run(stop)
+        except ConfigError as exc:
+            print(f"ecu: {exc}", file=sys.stderr)
+            return 2
     finally:
         bus.shutdown()
     print(f"ecu: stopped after {st.steps} steps; turnaround p50/p99/max {st.turnaround_p50_ms:.3f}/"

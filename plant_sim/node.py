@@ -35,6 +35,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -123,6 +124,17 @@ def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
         raise ConfigError(f"cycle: {exc}") from None
 
 
+def set_realtime_priority(priority: int) -> None:
+    """Run the calling thread (and the threads it starts) under SCHED_FIFO ``priority``
+    (1..99), so that other processes on a loaded host cannot preempt the loop.  Needs root or
+    CAP_SYS_NICE; a request that cannot be met is an error, not a silent downgrade."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as exc:
+        raise ConfigError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc}); allowed 1..99 and "
+                          f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
+
+
 # ------------------------------------------------------------------------- records
 
 class _CsvRows:
@@ -195,7 +207,7 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, plant, cfg: PlantConfig, *, platform: str = "phev",
                  realtime_factor: float = 1.0, command_cycle_s: float | None = None,
                  timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
-                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True):
+                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0):
         if not (math.isfinite(realtime_factor) and realtime_factor > 0):
             raise ValueError(f"realtime_factor = {realtime_factor!r}: must be finite and > 0")
         self.bus, self.plant, self.cfg = bus, plant, cfg
@@ -222,6 +234,7 @@ class PlantNode:
         self.clock, self.sleep = clock, sleep
         self.out_dir = Path(out_dir) if out_dir else None
         self.keep_rows = keep_rows
+        self.rt_priority = int(rt_priority)          # 0: normal scheduling
         self.rows: list[dict] = []
         self.stats = PlantStats(realtime_factor=self.rtf, step_s=self.step_s)
         self._ranges = {}
@@ -302,6 +315,8 @@ class PlantNode:
     # -- loop
     def run(self, stop_event: threading.Event | None = None) -> PlantStats:
         stop = stop_event or threading.Event()
+        if self.rt_priority:
+            set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
         notifier = can.Notifier(self.bus, [self.monitor], timeout=0.05)
         writer = _CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
@@ -438,12 +453,16 @@ def main(argv=None) -> int:
                                  description="Real-time plant process of the BTMS HIL rig.")
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", default=".", help="folder for plant.csv and plant_summary.json")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the loop under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
     ap.add_argument("--command-cycle", type=float, metavar="SECONDS",
                     help="the ECU's command period (default: controller.sample_s, else 1 s for the PHEV)")
     args = ap.parse_args(argv)
     try:
         if args.command_cycle is not None and not 0 < args.command_cycle <= 600:
             raise ConfigError(f"--command-cycle = {args.command_cycle:g} is out of range (allowed: (0, 600] s)")
+        if args.rt_priority and not 1 <= args.rt_priority <= 99:
+            raise ConfigError(f"--rt-priority {args.rt_priority} is out of range (allowed: 1..99)")
         scn = load_plant_scenario(args.scenario)
         cycle = args.command_cycle or scn.command_cycle_s
         stop = threading.Event()
@@ -456,7 +475,8 @@ def main(argv=None) -> int:
         print(f"plant: {exc}", file=sys.stderr)
         return EXIT_NO_BUS
     try:
-        node = build_node(scn, bus, out_dir=args.out, command_cycle_s=cycle, keep_rows=False)
+        node = build_node(scn, bus, out_dir=args.out, command_cycle_s=cycle, keep_rows=False,
+                          rt_priority=args.rt_priority)
         print(f"plant: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
               f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
         st = node.run(stop)

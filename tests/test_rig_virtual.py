@@ -457,3 +457,16 @@ def test_hil_in_process_run_writes_the_report(tmp_path):
     hil = res.report["hil"]
     assert hil["plant_steps"] == 3100 and hil["cmd_rejects"] == 0 and hil["meas_rejects"] == 0
     assert math.isfinite(hil["round_trip_p50_ms"]) and hil["round_trip_p50_ms"] > 0
+
+
+def test_realtime_priority_request_that_cannot_be_met_is_an_error(tmp_path):
+    """--rt-priority asks for SCHED_FIFO; an impossible request fails loudly (exit 2), it is
+    never silently downgraded to normal scheduling."""
+    scn = write_scenario(tmp_path)
+    proc = _run(["-m", "plant_sim.node", str(scn), "--rt-priority", "100"])
+    assert proc.returncode == 2 and "--rt-priority 100 is out of range (allowed: 1..99)" in proc.stderr
+    from plant_sim.node import set_realtime_priority
+    from btms_schema import ConfigError
+
+    with pytest.raises(ConfigError, match="SCHED_FIFO"):
+        set_realtime_priority(0)          # 0 is not a FIFO priority (EINVAL), with or without root
