@@ -329,6 +329,10 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
+def _mean(a: np.ndarray) -> float:
+    return float(np.mean(a)) if a.size else math.nan
+
+
 def hil_records(scn: Scenario, out: Path, mil: RunRecord) -> tuple[RunRecord, RunRecord]:
     """(HIL on the MIL's sample grid, HIL at the plant's 100 ms rows) from the nodes' CSVs."""
     p, e = read_csv(out / "plant.csv"), read_csv(out / "ecu.csv")
@@ -351,8 +355,8 @@ def hil_records(scn: Scenario, out: Path, mil: RunRecord) -> tuple[RunRecord, Ru
         rec.append(time_s=t, module_temp_c=float(np.interp(t, tp, p["module_temp_c"])),
                    inlet_temp_c=float(np.interp(t, tp, p["inlet_temp_c"])),
                    current_a=float(np.interp(t, tp, p["current_a"])), soc=float(np.interp(t, tp, p["soc"])),
-                   fan_velocity_mps=float(np.mean(p["fan_velocity_mps"][in_sample])) if in_sample.any() else math.nan,
-                   tempering_power_w=float(np.mean(p["tempering_power_w"][in_sample])) if in_sample.any() else math.nan,
+                   fan_velocity_mps=_mean(p["fan_velocity_mps"][in_sample]),
+                   tempering_power_w=_mean(p["tempering_power_w"][in_sample]),
                    status=ecu("status"), iterations=ecu("iterations"), fallback=ecu("fallback"),
                    turnaround_s=ecu("turnaround_s"), cost=ecu("cost"), round_trip_s=ecu("round_trip_s"))
     return rec, fine
@@ -475,7 +479,13 @@ def plot_timing(out: Path, path: Path, title: str) -> Path:
 
 
 def _fmt(v) -> str:
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}" if isinstance(v, float) else str(v)
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def _p50_p99_max(s: dict, key: str, unit: str) -> str:
+    return " / ".join(_fmt(s[f"{key}_{q}_{unit}"]) for q in ("p50", "p99", "max")) + f" {unit}"
 
 
 def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dict:
@@ -506,12 +516,9 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
         ("plant step / real-time factor", f"{scn.plant.step_s:g} s / {rtf:g}x "
                                           f"(wall step {scn.plant.step_s / rtf * 1e3:.3f} ms)"),
         ("plant steps, overruns", f"{s_hil['plant_steps']}, {s_hil['plant_overruns']}"),
-        ("plant wake-up lateness p50 / p99 / max", f"{_fmt(s_hil['lateness_p50_ms'])} / "
-                                                   f"{_fmt(s_hil['lateness_p99_ms'])} / {_fmt(s_hil['lateness_max_ms'])} ms"),
-        ("turnaround p50 / p99 / max", f"{_fmt(s_hil['turnaround_p50_ms'])} / {_fmt(s_hil['turnaround_p99_ms'])} / "
-                                       f"{_fmt(s_hil['turnaround_max_ms'])} ms"),
-        ("CAN round trip p50 / p99 / max", f"{_fmt(s_hil['round_trip_p50_ms'])} / {_fmt(s_hil['round_trip_p99_ms'])} / "
-                                           f"{_fmt(s_hil['round_trip_max_ms'])} ms"),
+        ("plant wake-up lateness p50 / p99 / max", _p50_p99_max(s_hil, "lateness", "ms")),
+        ("turnaround p50 / p99 / max", _p50_p99_max(s_hil, "turnaround", "ms")),
+        ("CAN round trip p50 / p99 / max", _p50_p99_max(s_hil, "round_trip", "ms")),
         ("actuation delay p50 / max (plant time)", f"{_fmt(s_hil['actuation_delay_p50_s'])} / "
                                                   f"{_fmt(s_hil['actuation_delay_max_s'])} s"),
         ("ECU overruns, fallback steps, invalid-measurement steps",

@@ -28,8 +28,9 @@ What is measured (all wall seconds):
 Safety: a plant frame with a bad CRC, a skipping or stalled counter or an
 out-of-range value is rejected and counted (MeasRejectCount).  If PLANT_MEASUREMENTS or
 PLANT_BATTERY had no valid frame younger than 3 cycle times at the sample instant (the
-bus timestamp of the triggering PLANT_STATUS), the step does not use them: MeasTimeoutActive is reported and NO command is sent, so the
-plant falls back to its safe fan after its command timeout.  While no plant frames
+bus timestamp of the triggering PLANT_STATUS), the step does not use them:
+MeasTimeoutActive is reported and NO command is sent, so the plant falls back to its
+safe fan after its command timeout.  While no plant frames
 arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  When the
 controller's solver fails (``Command.fallback``), the rule-based fallback controller
 produces the command for that step (ControllerMode FALLBACK, FallbackActive, and the
@@ -455,8 +456,9 @@ def main(argv=None) -> int:
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the loop under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
-    ap.add_argument("--out", default=".", help="folder for ecu.csv, ecu_summary.json and ecu.ready (written "
-                                                "once the ECU is on the bus; it holds the controller's sample time in s)")
+    ap.add_argument("--out", default=".",
+                    help="folder for ecu.csv, ecu_summary.json and ecu.ready (written once the ECU is on the bus; "
+                         "it holds the controller's sample time in s)")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)

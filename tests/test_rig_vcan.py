@@ -126,7 +126,8 @@ def test_two_processes_reject_corrupt_commands_and_go_safe_when_the_ecu_is_kille
         cmd = decoded("ECU_FAN_COMMAND")[-1][1]
         assert cmd["FanVelocityCmd"] == pytest.approx(24.0)
         pk = Packer("ECU")
-        for counter, corrupt in ((int(cmd["ECU_FAN_COMMAND_Counter"]), False), ((int(cmd["ECU_FAN_COMMAND_Counter"]) + 1) % 16, True)):
+        last = int(cmd["ECU_FAN_COMMAND_Counter"])
+        for counter, corrupt in ((last, False), ((last + 1) % 16, True)):   # stalled counter; bad CRC
             f = pk.pack("ECU_FAN_COMMAND", counter=counter, FanVelocityCmd=0.0, TemperingPowerCmd=0.0,
                         ControllerMode="RULE_BASED", ControlStep=int(cmd["ControlStep"]))
             data = bytearray(f.data)

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 
 from btms_hil.hil import _node_scenarios, read_csv, run_hil
-from btms_hil.mil import control_model_params, run_mil
+from btms_hil.mil import run_mil
 from btms_hil.scenario import Scenario, load_scenario
-from dbc import MessageMonitor, Packer, check_log, e2e_crc, load_database
+from dbc import Packer, check_log, e2e_crc, load_database
 from ecu_ctrl.controller import Command, Controller, SolverStatus
 from ecu_ctrl.node import EcuNode, EcuNodeScenario, build_controllers
 from plant_sim.node import PlantNode, PlantNodeScenario, build_node
