@@ -10,7 +10,6 @@ the first line says so.
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -42,12 +42,9 @@ CSV the orchestration layer writes (like a navigation unit), indexed by PlantTim
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
-import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -55,10 +52,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
-import numpy as np
 
 from btms_schema import ConfigError, from_mapping, load_yaml, spec
 from dbc import MessageMonitor, Packer, load_database, signal_range
+from dbc.node_runtime import CsvRows, install_stop_handlers, pct_ms, set_realtime_priority
 from dbc.bus import EXIT_NO_BUS, BusConfig, BusUnavailable, open_bus
 
 from .controller import Command, Measurement, Preview, SolverStatus
@@ -138,52 +135,7 @@ def build_controllers(scn: EcuNodeScenario, trip_csv: str | Path | None):
     return ctrl, fallback
 
 
-def set_realtime_priority(priority: int) -> None:
-    """Run the calling thread (and the threads it starts) under SCHED_FIFO ``priority``
-    (1..99), so that other processes on a loaded host cannot preempt the loop.  Needs root or
-    CAP_SYS_NICE; a request that cannot be met is an error, not a silent downgrade."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-    except (OSError, AttributeError, ValueError) as exc:
-        raise ConfigError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc}); allowed 1..99 and "
-                          f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
-
-
 # ------------------------------------------------------------------------- records
-
-class _CsvRows:
-    """CSV rows, flushed at least every ``FLUSH_S`` wall seconds and on close (SIGINT/SIGTERM
-    close it): a stopped run keeps every row, a killed one all but the last second.  Not every
-    row: on a slow file system (the VM's shared folder) a flush per row costs the loop its
-    deadlines."""
-
-    FLUSH_S = 1.0
-
-    def __init__(self, path: Path, columns):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = path.open("w", newline="")
-        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
-        self._w.writeheader()
-        self._fh.flush()
-        self._flushed = time.monotonic()
-
-    def write(self, row: dict) -> None:
-        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
-                          for k, v in row.items()})
-        now = time.monotonic()
-        if now - self._flushed >= self.FLUSH_S:
-            self._fh.flush()
-            self._flushed = now
-
-    def close(self) -> None:
-        self._fh.close()
-
-
-def _pct_ms(values, q: float) -> float:
-    a = np.asarray(values, dtype=float)
-    a = a[np.isfinite(a)]
-    return float(np.percentile(a, q) * 1e3) if a.size else math.nan
-
 
 @dataclass
 class EcuStats:
@@ -307,7 +259,7 @@ class EcuNode:
         if self.rt_priority:
             set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
         notifier = can.Notifier(self.bus, [self._receiver], timeout=0.05)
-        writer = _CsvRows(self.out_dir / "ecu.csv", CSV_COLUMNS) if self.out_dir else None
+        writer = CsvRows(self.out_dir / "ecu.csv", CSV_COLUMNS) if self.out_dir else None
         self._t0 = self.clock()
         try:
             self._loop(stop, writer)
@@ -429,9 +381,9 @@ class EcuNode:
     def _finish(self) -> None:
         st = self.stats
         st.wall_s = self.clock() - self._t0
-        st.turnaround_p50_ms, st.turnaround_p99_ms = _pct_ms(self._turnarounds, 50), _pct_ms(self._turnarounds, 99)
+        st.turnaround_p50_ms, st.turnaround_p99_ms = pct_ms(self._turnarounds, 50), pct_ms(self._turnarounds, 99)
         st.turnaround_max_ms = max(self._turnarounds) * 1e3 if self._turnarounds else math.nan
-        st.round_trip_p50_ms, st.round_trip_p99_ms = _pct_ms(self._round_trips, 50), _pct_ms(self._round_trips, 99)
+        st.round_trip_p50_ms, st.round_trip_p99_ms = pct_ms(self._round_trips, 50), pct_ms(self._round_trips, 99)
         st.round_trip_max_ms = max(self._round_trips) * 1e3 if self._round_trips else math.nan
         st.meas_rejects = {n: self.monitor.rejects(n) for n in self.monitor.message_names}
         if self.out_dir:
@@ -440,14 +392,6 @@ class EcuNode:
 
 
 # ---------------------------------------------------------------------------- main
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM end the loop cleanly (logs flushed, exit 0)."""
-    def handler(signum, _frame):
-        stop.set()
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ecu_ctrl.node", description="ECU process of the BTMS HIL rig.")

@@ -32,11 +32,8 @@ because command ages are bus-timestamp differences.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
-import os
-import signal
 import sys
 import threading
 import time
@@ -48,6 +45,7 @@ import numpy as np
 
 from btms_schema import ConfigError, from_mapping, load_yaml, spec
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
+from dbc.node_runtime import CsvRows, install_stop_handlers, pct_ms, set_realtime_priority
 from dbc.bus import EXIT_NO_BUS, BusConfig, BusUnavailable, open_bus
 
 from .config import PlantConfig
@@ -124,50 +122,7 @@ def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
         raise ConfigError(f"cycle: {exc}") from None
 
 
-def set_realtime_priority(priority: int) -> None:
-    """Run the calling thread (and the threads it starts) under SCHED_FIFO ``priority``
-    (1..99), so that other processes on a loaded host cannot preempt the loop.  Needs root or
-    CAP_SYS_NICE; a request that cannot be met is an error, not a silent downgrade."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-    except (OSError, AttributeError, ValueError) as exc:
-        raise ConfigError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc}); allowed 1..99 and "
-                          f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
-
-
 # ------------------------------------------------------------------------- records
-
-class _CsvRows:
-    """CSV rows, flushed at least every ``FLUSH_S`` wall seconds and on close (SIGINT/SIGTERM
-    close it): a stopped run keeps every row, a killed one all but the last second.  Not every
-    row: on a slow file system (the VM's shared folder) a flush per row costs the loop its
-    deadlines."""
-
-    FLUSH_S = 1.0
-
-    def __init__(self, path: Path, columns):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = path.open("w", newline="")
-        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
-        self._w.writeheader()
-        self._fh.flush()
-        self._flushed = time.monotonic()
-
-    def write(self, row: dict) -> None:
-        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
-                          for k, v in row.items()})
-        now = time.monotonic()
-        if now - self._flushed >= self.FLUSH_S:
-            self._fh.flush()
-            self._flushed = now
-
-    def close(self) -> None:
-        self._fh.close()
-
-
-def _pct_ms(a: np.ndarray, q: float) -> float:
-    return float(np.percentile(a, q) * 1e3) if a.size else math.nan
-
 
 @dataclass
 class PlantStats:
@@ -318,7 +273,7 @@ class PlantNode:
         if self.rt_priority:
             set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
         notifier = can.Notifier(self.bus, [self.monitor], timeout=0.05)
-        writer = _CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
+        writer = CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
             self._loop(stop, writer)
         finally:
@@ -415,7 +370,7 @@ class PlantNode:
         lat = getattr(self, "_lateness", np.zeros(0))
         lat = lat[np.isfinite(lat)]
         st.wall_s = self.clock() - getattr(self, "_t0", self.clock())
-        st.lateness_p50_ms, st.lateness_p99_ms = _pct_ms(lat, 50), _pct_ms(lat, 99)
+        st.lateness_p50_ms, st.lateness_p99_ms = pct_ms(lat, 50), pct_ms(lat, 99)
         st.lateness_max_ms = float(lat.max() * 1e3) if lat.size else math.nan
         d = np.asarray(getattr(self, "_delays", []), dtype=float)
         if d.size:
@@ -438,14 +393,6 @@ def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, command_cy
     return PlantNode(bus, plant, scn.plant, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
                      command_cycle_s=cycle, timeout_cycles=scn.rig.command_timeout_cycles,
                      out_dir=out_dir, **kwargs)    # the cycle is already truncated to duration_s
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM end the loop cleanly (logs flushed, exit 0)."""
-    def handler(signum, _frame):
-        stop.set()
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def main(argv=None) -> int:

@@ -465,7 +465,7 @@ def test_realtime_priority_request_that_cannot_be_met_is_an_error(tmp_path):
     scn = write_scenario(tmp_path)
     proc = _run(["-m", "plant_sim.node", str(scn), "--rt-priority", "100"])
     assert proc.returncode == 2 and "--rt-priority 100 is out of range (allowed: 1..99)" in proc.stderr
-    from plant_sim.node import set_realtime_priority
+    from dbc.node_runtime import set_realtime_priority
     from btms_schema import ConfigError
 
     with pytest.raises(ConfigError, match="SCHED_FIFO"):

@@ -1,0 +1,71 @@
+"""What both rig processes share besides the frames: stop signals, real-time priority,
+CSV records and percentiles.  It sits beside the contract (plant_sim and ecu_ctrl may
+not import each other), and holds no physics and no control.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from btms_schema import ConfigError
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM end the loop cleanly (logs flushed, exit 0)."""
+    def handler(signum, _frame):
+        stop.set()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def set_realtime_priority(priority: int) -> None:
+    """Run the calling thread (and the threads it starts) under SCHED_FIFO ``priority``
+    (1..99), so that other processes on a loaded host cannot preempt the loop.  Needs root or
+    CAP_SYS_NICE; a request that cannot be met is an error, not a silent downgrade."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as exc:
+        raise ConfigError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc}); allowed 1..99 and "
+                          f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
+
+
+class CsvRows:
+    """CSV rows, flushed at least every ``FLUSH_S`` wall seconds and on close (SIGINT/SIGTERM
+    close it): a stopped run keeps every row, a killed one all but the last second.  Not every
+    row: on a slow file system (the VM's shared folder) a flush per row costs the loop its
+    deadlines."""
+
+    FLUSH_S = 1.0
+
+    def __init__(self, path: Path, columns):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = path.open("w", newline="")
+        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
+        self._w.writeheader()
+        self._fh.flush()
+        self._flushed = time.monotonic()
+
+    def write(self, row: dict) -> None:
+        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
+                          for k, v in row.items()})
+        now = time.monotonic()
+        if now - self._flushed >= self.FLUSH_S:
+            self._fh.flush()
+            self._flushed = now
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def pct_ms(values, q: float) -> float:
+    """q-th percentile of finite ``values`` (s) in ms; NaN when there are none."""
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q) * 1e3) if a.size else math.nan
