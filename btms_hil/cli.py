@@ -111,8 +111,17 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: sub-commands whose own argument parser reads everything after the sub-command's name
+PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
+               "identify": cmd_identify, "demo": cmd_demo}
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASSTHROUGH:     # argparse's REMAINDER would swallow their --options
+        args = argparse.Namespace(func=PASSTHROUGH[argv[0]], rest=argv[1:])
+    else:
+        args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as exc:

@@ -1,0 +1,49 @@
+"""The `btms` command line end to end: MIL run folder, the Table 5.1 sweep, identification."""
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ecu_ctrl.control_model import ControlModelParams
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def btms(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "btms_hil.cli", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_mil_writes_timeseries_plot_and_summary(tmp_path):
+    scn = tmp_path / "short.yaml"
+    scn.write_text("name: short\ncycle: us06\nduration_s: 120\ncontroller: {type: rule_based}\n")
+    r = btms("mil", str(scn), "--out", str(tmp_path / "run"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((tmp_path / "run" / "timeseries.csv").open()))
+    assert len(rows) == 121 and float(rows[-1]["time_s"]) == 120.0
+    assert (tmp_path / "run" / "temperature_fan.png").stat().st_size > 10_000
+    assert "peak T" in (tmp_path / "run" / "summary.txt").read_text()
+
+
+def test_sweep_quick_prints_table_5_1_rows(tmp_path):
+    r = btms("sweep", "--quick", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((tmp_path / "table_5_1.csv").open()))
+    assert [row["cycle"] for row in rows] == ["calgary_vancouver", "4xus06", "udds"]
+    for row in rows:
+        assert 0 < float(row["turnaround_mean_s"]) < 1.0
+    assert "thesis TA" in r.stdout
+
+
+@pytest.mark.slow
+def test_identify_writes_parameters_the_ecu_loads(tmp_path):
+    r = btms("identify", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    p = ControlModelParams.load(tmp_path / "control_model.yaml")
+    assert p.a1 > 0 and p.a2 > 0 and 0.1 < p.m < 2.0
+    errors = {line.split()[0]: float(line.split()[1]) for line in r.stdout.splitlines()
+              if line.split() and line.split()[0] in ("ftp75", "udds", "us06")}
+    assert set(errors) == {"ftp75", "udds", "us06"}
+    assert all(e < 2.0 for e in errors.values()), errors     # thesis: 0.474, 0.776, 1.56 %
