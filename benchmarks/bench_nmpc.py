@@ -210,22 +210,29 @@ def make(name: str, cfg: NmpcConfig):
     raise ValueError(f"unknown solver {name!r}")
 
 
-def closed_loop(ctrl, current, steps, temp0=TEMP0):
+def closed_loop(ctrl, current, steps, temp0=TEMP0, budget_s=math.inf):
     """Returns T_{k+1}, V_k, turnaround (s) and thread CPU time (s) of the active steps, statuses.
 
     The CPU time of the whole ``step`` call (time.thread_time) excludes time the process
     was preempted, so it separates the solver's cost from interference by other
-    processes on the machine; the turnaround is wall time, as the thesis defines it."""
+    processes on the machine; the turnaround is wall time, as the thesis defines it.
+    The loop stops early once the steps have taken ``budget_s`` of wall time (the arrays
+    are then shorter than ``steps``)."""
     n = ctrl.cfg.horizon
     temp = temp0
     temps, vs, turn, cpu, status = np.empty(steps), np.empty(steps), [], [], []
     clock = time.thread_time
+    spent = 0.0
     for k in range(steps):
+        if spent > budget_s:
+            temps, vs = temps[:k], vs[:k]
+            break
         meas = Measurement(time_s=float(k), module_temp_c=temp, inlet_temp_c=T_IN)
         prev = Preview(current_a=current[k:k + n])
-        c0 = clock()
+        c0, w0 = clock(), time.perf_counter()
         cmd = ctrl.step(meas, prev)
         c1 = clock()
+        spent += time.perf_counter() - w0
         temp = float(step_euler(temp, cmd.fan_velocity_mps, current[k], T_IN, PARAMS, 1.0))
         temps[k], vs[k] = temp, cmd.fan_velocity_mps
         status.append(cmd.status)
@@ -257,6 +264,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scenarios", type=str, default=None,
                     help="comma list of <udds|us06x4>_v<V_max>[_g<gamma>], e.g. udds_v24,us06x4_v50,udds_v24_g1")
     ap.add_argument("--steps", type=int, default=None, help="window length for every N_p (overrides defaults)")
+    ap.add_argument("--budget", type=float, default=None,
+                    help="wall-time budget (s) per solver and cell; a solver over it stops early and is compared "
+                         "with fast on the same samples (default 30 quick, 180 full)")
     args = ap.parse_args(argv)
 
     horizons = [10, 20] if args.quick else [10, 20, 50, 200, 400]
@@ -286,6 +296,7 @@ def main(argv=None) -> int:
             return 30
         return {10: 300, 20: 300, 50: 300, 200: 120, 400: 60}.get(n, 60)
 
+    budget = args.budget if args.budget is not None else (30.0 if args.quick else 180.0)
     currents, source = load_currents()
     print(f"# NMPC benchmark  ({platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
           f"python {platform.python_version()}, numpy {np.__version__}); load average at start "
@@ -296,6 +307,8 @@ def main(argv=None) -> int:
           f"start {TEMP0} degC, T_in {T_IN} degC, plant = control model")
     print("# turnaround in ms over the active samples of the window; dJ = J/J_fast - 1; "
           "x = ratio of p99 (median) to fast's")
+    print(f"# steps marked * : the solver exceeded the {budget:g} s budget of the cell and stopped early "
+          f"(J and dJ then cover those samples only)")
     hdr = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'setup_s':>7} {'med_ms':>8} {'p99_ms':>8} "
            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'x p99':>7} {'x med':>7} {'x cpu':>7} "
            f"{'maxit':>5} {'fail':>4} {'warn':>4} {'reinit':>6}")
@@ -315,24 +328,29 @@ def main(argv=None) -> int:
                     t0 = time.perf_counter()
                     ctrl = make(name, cfg)
                     setup = time.perf_counter() - t0
-                    temps, vs, turn, cpu, status = closed_loop(ctrl, cur, steps)
+                    temps, vs, turn, cpu, status = closed_loop(ctrl, cur, steps,
+                                                               budget_s=math.inf if name == "fast" else budget)
+                done = temps.size
                 J = closed_loop_cost(temps, vs, cfg)
                 med, p99, mx = stats(turn)
                 cpu99 = stats(cpu)[1]
                 maxit = sum(s == SolverStatus.MAX_ITER for s in status)
                 fail = sum(s in (SolverStatus.FAILED, SolverStatus.INFEASIBLE) for s in status)
                 row = dict(scenario=sc, n=n, steps=steps, solver=name, setup=setup, med=med, p99=p99, max=mx,
-                           cpu99=cpu99, J=J, temps=temps, maxit=maxit, fail=fail)
+                           cpu99=cpu99, J=J, temps=temps, vs=vs, maxit=maxit, fail=fail)
                 if name == "fast":
                     base = row
-                row["dJ"] = J / base["J"] - 1.0
-                row["dT"] = float(np.max(np.abs(temps - base["temps"])))
+                # compared on the same samples (a solver over budget stopped early)
+                j_base = base["J"] if done == steps else closed_loop_cost(base["temps"][:done], base["vs"][:done], cfg)
+                row["dJ"] = J / j_base - 1.0
+                row["dT"] = float(np.max(np.abs(temps - base["temps"][:done])))
                 row["xp99"], row["xmed"] = p99 / base["p99"], med / base["med"]
                 row["xcpu"] = cpu99 / base["cpu99"]
                 row["warn"] = cap.warnings
                 reinit = getattr(ctrl, "cg_reinit_count", None) if name.startswith("cgmres") else None
                 results.append(row)
-                print(f"{sc:<11} {n:>4} {steps:>5} {name:<9} {setup:>7.2f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
+                shown = f"{done}*" if done < steps else f"{steps}"
+                print(f"{sc:<11} {n:>4} {shown:>5} {name:<9} {setup:>7.2f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
                       f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {row['dJ']:>9.1e} {row['xp99']:>7.1f} "
                       f"{row['xmed']:>7.1f} {row['xcpu']:>7.1f} {maxit:>5} {fail:>4} {cap.warnings:>4} "
                       f"{'-' if reinit is None else reinit:>6}", flush=True)
