@@ -105,7 +105,7 @@ class PhevPlant:
         r = self.cell.resistance_ohm(soc, self.temp_c, i) * self.cfg.resistance_factor
         tin = self.cfg.cabin_temp_c
         flows = self.thermal.heat_flows(self.temp_c, i, tin, v, r)
-        self.temp_c = self.thermal.step(self.temp_c, dt_s, i, tin, v, r)
+        self.temp_c = self.thermal.advance(self.temp_c, dt_s, tin, flows)
         self.soc -= i * dt_s / self._q_as
         self.joule_energy_j += flows.joule_w * dt_s
         self.transferred_energy_j += flows.transferred_w * dt_s

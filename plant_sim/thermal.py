@@ -144,7 +144,12 @@ class _LumpedModule:
              velocity_mps: float, resistance_ohm: float) -> float:
         """Module temperature after ``dt_s``: inputs held, conductance frozen at the step's
         start, exact solution of C dT/dt = Q_gen - UA (T - T_in)."""
-        f = self.heat_flows(temp_c, current_a, inlet_temp_c, velocity_mps, resistance_ohm)
+        return self.advance(temp_c, dt_s, inlet_temp_c,
+                            self.heat_flows(temp_c, current_a, inlet_temp_c, velocity_mps, resistance_ohm))
+
+    def advance(self, temp_c: float, dt_s: float, inlet_temp_c: float, f: HeatFlows) -> float:
+        """The exact step of :meth:`step` from the step-start heat flows ``f`` (a caller that
+        needs the flows anyway, e.g. for energy bookkeeping, evaluates the correlations once)."""
         d = temp_c - inlet_temp_c
         if abs(d) < 1e-9:                      # no driving difference: UA undefined, use the rate
             return temp_c + dt_s * f.net_w / self.heat_capacity_jpk
