@@ -80,7 +80,7 @@ import numpy as np
 from .control_model import ControlModelParams
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
 from .nmpc import NmpcSolution, expand_plan, pad_preview
-from .nmpc_config import NmpcConfig
+from .nmpc_config import NmpcConfig, fallback_velocity
 
 FAST_SOLVERS = ("fast", "rti", "cgmres")
 
@@ -638,13 +638,8 @@ class FastNmpc(Controller):
 
     # -- controller step ------------------------------------------------------------------
     def _fallback_velocity(self, temp0_c: float) -> float:
-        """As Nmpc: V_max when above T_ref or unknown (cooling is thermally safe), else the
-        shifted previous plan (or eps)."""
-        cfg = self.cfg
-        if not math.isfinite(temp0_c) or temp0_c > cfg.temp_ref_c:
-            return cfg.v_max_mps
-        shifted = self.shifted_plan()
-        return float(shifted[0]) if shifted is not None else cfg.v_min_mps
+        """nmpc_config.fallback_velocity: the rule shared by every backend."""
+        return fallback_velocity(self.cfg, temp0_c, self.shifted_plan())
 
     def step(self, meas: Measurement, preview: Preview) -> Command:
         cfg = self.cfg

@@ -31,7 +31,7 @@ import numpy as np
 from .control_model import ControlModelParams, casadi_temp_rate, step_euler
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
 from .cost import casadi_stage_cost, casadi_stage_residuals, stage_cost
-from .nmpc_config import NmpcConfig
+from .nmpc_config import NmpcConfig, fallback_velocity
 
 
 class NmpcSolution(NamedTuple):
@@ -343,13 +343,8 @@ class Nmpc(Controller):
 
     # -- controller step ------------------------------------------------------------
     def _fallback_velocity(self, temp0_c: float) -> float:
-        """V_max when the module is above T_ref or its temperature is unknown (cooling is
-        always thermally safe); otherwise the shifted previous plan (or eps)."""
-        cfg = self.cfg
-        if not math.isfinite(temp0_c) or temp0_c > cfg.temp_ref_c:
-            return cfg.v_max_mps
-        shifted = self.shifted_plan()
-        return float(shifted[0]) if shifted is not None else cfg.v_min_mps
+        """nmpc_config.fallback_velocity: the rule shared by every backend."""
+        return fallback_velocity(self.cfg, temp0_c, self.shifted_plan())
 
     def step(self, meas: Measurement, preview: Preview) -> Command:
         cfg = self.cfg

@@ -26,6 +26,7 @@ solving, as in the thesis (section 4.2.3).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -77,3 +78,13 @@ class NmpcConfig:
         for key, ok, allowed in checks:
             if not ok:
                 raise ValueError(f"nmpc.{key} = {getattr(self, key)!r} is out of range (allowed: {allowed})")
+
+
+def fallback_velocity(cfg: NmpcConfig, temp0_c: float, shifted_plan) -> float:
+    """The command every NMPC backend applies when its solve fails (flagged, never silent):
+    V_max when the module is above T_ref or its temperature is unknown (cooling is always
+    thermally safe); otherwise the first value of the shifted previous plan (or eps)."""
+    if not math.isfinite(temp0_c) or temp0_c > cfg.temp_ref_c:
+        return cfg.v_max_mps
+    return float(shifted_plan[0]) if shifted_plan is not None else cfg.v_min_mps
+
