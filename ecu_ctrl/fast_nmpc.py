@@ -80,7 +80,7 @@ import numpy as np
 from .control_model import ControlModelParams
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
 from .nmpc import NmpcSolution, expand_plan, pad_preview
-from .nmpc_config import NmpcConfig, fallback_velocity
+from .nmpc_config import NmpcConfig, fallback_velocity, mid_range_guess, shift_plan
 
 FAST_SOLVERS = ("fast", "rti", "cgmres")
 
@@ -573,12 +573,10 @@ class FastNmpc(Controller):
 
     def default_guess(self) -> np.ndarray:
         """Initial guess when there is no previous plan: mid-range fan (as Nmpc)."""
-        return np.full(self.cfg.n_c, 0.5 * (self.cfg.v_min_mps + self.cfg.v_max_mps))
+        return mid_range_guess(self.cfg)
 
     def shifted_plan(self) -> np.ndarray | None:
-        if self._plan is None:
-            return None
-        return np.concatenate([self._plan[1:], self._plan[-1:]])
+        return shift_plan(self._plan)
 
     # -- one horizon problem ----------------------------------------------------------------
     def _guess(self, u_guess):

@@ -31,7 +31,7 @@ import numpy as np
 from .control_model import ControlModelParams, casadi_temp_rate, step_euler
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
 from .cost import casadi_stage_cost, casadi_stage_residuals, stage_cost
-from .nmpc_config import NmpcConfig, fallback_velocity
+from .nmpc_config import NmpcConfig, fallback_velocity, mid_range_guess, shift_plan
 
 
 class NmpcSolution(NamedTuple):
@@ -260,13 +260,11 @@ class Nmpc(Controller):
     # -- one horizon solve -----------------------------------------------------------
     def default_guess(self) -> np.ndarray:
         """Initial guess when there is no previous plan: mid-range fan."""
-        return np.full(self.cfg.n_c, 0.5 * (self.cfg.v_min_mps + self.cfg.v_max_mps))
+        return mid_range_guess(self.cfg)
 
     def shifted_plan(self) -> np.ndarray | None:
         """The previous plan shifted by one sample (last value repeated)."""
-        if self._plan is None:
-            return None
-        return np.concatenate([self._plan[1:], self._plan[-1:]])
+        return shift_plan(self._plan)
 
     def _shifted_multipliers(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """Previous multipliers shifted like the plan (per block of x = [u; T])"""

@@ -88,3 +88,17 @@ def fallback_velocity(cfg: NmpcConfig, temp0_c: float, shifted_plan) -> float:
         return cfg.v_max_mps
     return float(shifted_plan[0]) if shifted_plan is not None else cfg.v_min_mps
 
+
+def mid_range_guess(cfg: NmpcConfig):
+    """Initial plan when there is no previous one: mid-range fan over the control horizon."""
+    import numpy as np
+
+    return np.full(cfg.n_c, 0.5 * (cfg.v_min_mps + cfg.v_max_mps))
+
+
+def shift_plan(plan):
+    """A plan shifted by one sample, last value repeated (the warm start of every backend)."""
+    import numpy as np
+
+    return None if plan is None else np.concatenate([plan[1:], plan[-1:]])
+
