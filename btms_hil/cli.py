@@ -9,7 +9,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from btms_schema import ConfigError
+from btms_schema import BtmsError
+from dbc.node_runtime import EXIT_USAGE, ArgumentParser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("btms-hil")
+    except PackageNotFoundError:        # running from a source tree without an install
+        return "unknown (not installed)"
 
 
 def _out_dir(args, scn_name: str, kind: str) -> Path:
@@ -23,24 +33,49 @@ def _out_dir(args, scn_name: str, kind: str) -> Path:
 def cmd_mil(args) -> int:
     from .mil import run_mil
     from .results import plot_runs, summary_table
+    from .runfolder import RunFolder
     from .scenario import load_scenario
 
+    scns = [load_scenario(path) for path in args.scenario]        # all validated before any run
+    names = [s.name for s in scns]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise BtmsError(f"{args.scenario[names.index(dup[0])]}: name: {dup[0]!r} is given twice "
+                        f"(allowed: distinct names, they name the run's subfolders)")
+    top = _out_dir(args, scns[0].name if len(scns) == 1 else "compare", "mil")
     records, summaries = [], []
-    for path in args.scenario:
-        scn = load_scenario(path)
-        out = _out_dir(args, scn.name, "mil") if len(args.scenario) == 1 else \
-            _out_dir(args, "compare", "mil") / scn.name
-        res = run_mil(scn, out, progress=not args.quiet)
-        records.append(res.record)
-        summaries.append(res.summary)
-    ev = scn.platform == "ev"
-    top = Path(args.out) if args.out else out if len(args.scenario) == 1 else out.parent
-    table = summary_table(summaries, ev=ev)
-    (top / "summary.txt").write_text(table + "\n")
-    png = plot_runs(records, top / "temperature_fan.png", title=", ".join(r.label for r in records), ev=ev)
+    with RunFolder(top, force=args.force) as folder:
+        for scn in scns:
+            res = run_mil(scn, folder.path if len(scns) == 1 else folder.path / scn.name,
+                          progress=not args.quiet)
+            records.append(res.record)
+            summaries.append(res.summary)
+        ev = scns[0].platform == "ev"
+        table = summary_table(summaries, ev=ev)
+        (folder.path / "summary.txt").write_text(table + "\n")
+        png = plot_runs(records, folder.path / "temperature_fan.png", title=", ".join(r.label for r in records), ev=ev)
     print(table)
     print(f"\nwrote {top}/ (timeseries.csv, summary.txt, {png.name})")
     return 0
+
+
+def _node(kind: str, rest: list[str]) -> int:
+    """``btms plant|ecu SCENARIO``: the whole scenario validated first (a packaged name works),
+    then the node on the resolved file; --out defaults to runs/<time>_<kind>_<name>."""
+    from .scenario import load_scenario, resolve_path
+
+    if rest and not rest[0].startswith("-"):
+        scn = load_scenario(rest[0])
+        rest = [str(resolve_path(rest[0]))] + rest[1:]
+        if "--out" not in rest and not any(a.startswith("--out=") for a in rest):
+            import time
+
+            rest += ["--out", str(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{kind}_{scn.name}")]
+    if kind == "plant":
+        from plant_sim.node import main as node_main
+    else:
+        from ecu_ctrl.node import main as node_main
+    return node_main(rest, prog=f"btms {kind}")
 
 
 def cmd_hil(args) -> int:
@@ -50,17 +85,11 @@ def cmd_hil(args) -> int:
 
 
 def cmd_plant(args) -> int:
-    from plant_sim.node import main as node_main
-
-    return node_main(args.rest)
+    return _node("plant", args.rest)
 
 
 def cmd_ecu(args) -> int:
-    from ecu_ctrl.node import main as node_main
-
-    return node_main(args.rest)
-
-
+    return _node("ecu", args.rest)
 def cmd_sweep(args) -> int:
     from .sweep import main as sweep_main
 
@@ -84,16 +113,18 @@ def cmd_scenarios(args) -> int:
 
     for p in packaged_scenarios():
         scn = load_scenario(p)
-        print(f"{p.stem:<34} {scn.platform:<5} {scn.cycle:<18} {scn.controller.get('type', '?')}")
+        print(f"{p.stem:<34} {scn.platform:<5} {scn.cycle:<18} {scn.controller_spec.type}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="btms", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = ArgumentParser(prog="btms", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action="version", version=f"btms-hil {_version()}")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=ArgumentParser)
     p = sub.add_parser("mil", help="run scenario(s) model-in-the-loop; several are overlaid")
     p.add_argument("scenario", nargs="+", help="scenario YAML file(s) or packaged names")
     p.add_argument("--out", help="run folder (default runs/<time>_mil_<name>)")
+    p.add_argument("--force", action="store_true", help="replace an existing run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_mil)
     for name, func, helptext in (
@@ -124,9 +155,9 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except BtmsError as exc:
         print(f"btms: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("btms: interrupted; what was recorded so far is on disk", file=sys.stderr)
         return 130

@@ -29,7 +29,7 @@ def _prebuild_fast_nmpc() -> None:
         from ecu_ctrl._fastnmpc import build
 
         build()
-    except Exception as exc:  # the pure-Python fallback still works; say why it is slower
+    except (ImportError, OSError) as exc:  # no compiler: the pure-Python kernel still works, slower
         print(f"demo: fast NMPC C kernel not built ({exc}); the ECU uses the pure-Python kernel", flush=True)
 
 
@@ -41,7 +41,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     py = sys.executable
-    hil = [py, "-m", "btms_hil.hil", args.scenario, "--out", str(out)]
+    hil = [py, "-m", "btms_hil.cli", "hil", args.scenario, "--out", str(out)]
+    if out.exists():
+        print(f"demo: replacing the previous demo run in {out}", flush=True)
     if args.in_process:
         mode = "in-process"
     elif _run([str(SCRIPTS / "vm" / "host-has-vcan"), "--setup", "--quiet"]) == 0:
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
         mode = "vm"
     if mode == "host":
         print("demo: plant and ECU as two processes on this host's SocketCAN vcan0", flush=True)
-        rc = _run([str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)])
+        rc = _run(hil + ["--force"])
     elif mode == "vm":
         if ROOT not in out.resolve().parents:
             print(f"demo: the run folder must be inside the project ({ROOT}): the VM shares only that "
@@ -61,17 +63,18 @@ def main(argv=None) -> int:
         rc = _run(["bash", str(SCRIPTS / "vm" / "setup.sh")])
         _prebuild_fast_nmpc()
         if rc == 0:
-            env_cmd = ["env", "BTMS_HIL_SKIP_REPORT=1", str(SCRIPTS / "run-hil"), args.scenario, "--out", str(out)]
-            rc = _run([str(SCRIPTS / "vcan-vm"), "--timeout", "900", "--", *env_cmd])
+            # record inside the VM (python there is ~20x slower), write the report here
+            rc = _run([str(SCRIPTS / "vcan-vm"), "--timeout", "900", "--", str(SCRIPTS / "run-hil"),
+                       args.scenario, "--out", str(out), "--force", "--no-report"])
             if rc == 0:
-                rc = _run(hil + ["--report", "processes"])
+                rc = _run(hil + ["--report-only"])
         else:
             print("demo: the VM could not be set up; falling back to python-can's virtual bus", flush=True)
             mode = "in-process"
     if mode == "in-process":
         print("demo: NOTE - no SocketCAN here: plant and ECU run as threads in ONE process on python-can's "
               "virtual bus (not a real CAN interface)", flush=True)
-        rc = _run(hil + ["--in-process"])
+        rc = _run(hil + ["--in-process", "--force"])
     report = out / "summary.txt"
     if rc == 0 and report.exists():   # the report's table was printed above by btms_hil.hil
         print(f"\ndemo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png)")

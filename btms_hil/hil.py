@@ -1,23 +1,26 @@
 """HIL launcher and report: plant and ECU on the scenario's CAN bus, then MIL vs HIL.
 
-    python -m btms_hil.hil SCENARIO --out runs/X               # two OS processes (socketcan, real CAN)
-    python -m btms_hil.hil SCENARIO --out runs/X --in-process  # two threads on python-can's virtual bus
+    btms hil SCENARIO --out runs/X               # two OS processes on the scenario's bus (SocketCAN)
+    btms hil SCENARIO --out runs/X --in-process  # two threads on python-can's virtual bus
 
-Steps (the thesis's HIL experiment, section 5.2.2, Figures 5.21-5.23):
+The one launcher (``launch_scripts/run-hil`` is a thin call of it, inside the VM too):
 
-1. write ``trip_prediction.csv`` -- the trip's load profile computed here with plant_sim,
+1. validate the whole scenario (every section, by its owner) and the bus, before any file;
+2. write ``trip_prediction.csv`` -- the trip's load profile computed here with plant_sim,
    handed to the ECU as a file (like a navigation unit; the ECU never imports plant_sim);
-2. start the bus recorder (a third bus connection; python-can's ``can.Logger`` ->
-   candump ``bus.log``), the ECU (``python -m ecu_ctrl.node``, same python), wait for
-   its first ECU_STATUS (``ecu.ready``), then the plant (``python -m plant_sim.node``);
-3. wait for the plant to reach the end of the cycle, SIGINT the ECU (and anything
-   still running), collect ``plant.csv``/``ecu.csv`` and their summaries;
-4. run the SAME scenario model-in-the-loop (``mil/``) and write the report:
-   ``report.md``, ``summary.txt``, ``mil_vs_hil.png``, ``timing.png``, ``hil_timeseries.csv``
-   (the HIL run on the controller's sample grid) and ``hil.json``.
+3. record the bus (this process's own bus connection, python-can's ``can.Logger`` -> candump
+   ``bus.log``), start the ECU (``btms ecu``), wait until it is on the bus (its first
+   ECU_STATUS), then the plant (``btms plant``); both read the command period from the
+   scenario (``rig.command_period_s``);
+4. wait for the plant to reach the end of the cycle, SIGINT the ECU, collect ``plant.csv`` /
+   ``ecu.csv`` and their summaries;
+5. run the SAME scenario model-in-the-loop (``mil/``: the same ECU application) and write the
+   report: ``report.md``, ``summary.txt``, ``mil_vs_hil.png``, ``timing.png``,
+   ``hil_timeseries.csv`` (the HIL run on the controller's sample grid) and ``hil.json``.
 
-``launch_scripts/run-hil`` does steps 2-3 in bash with the phases ``--prepare``,
-``--record-bus`` and ``--report`` of this module.
+The run folder is marked ``INCOMPLETE`` until the report is written (an interrupted or
+failed run keeps the marker, with the reason); an existing folder is not overwritten without
+``--force``.
 
 The HIL record compared with MIL is taken on the MIL's sample grid t_k = k*sample_s:
 module temperature at t_k (the plant's 100 ms rows hit t_k exactly), the fan as the
@@ -26,7 +29,6 @@ few plant steps into the sample), and the ECU's turnaround of sample k.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -37,19 +39,22 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import can
 import numpy as np
 
-from btms_schema import ConfigError
+from btms_schema import BtmsError, ConfigError, RigError
+from btms_schema.scenario import ScenarioFile
 from dbc import check_log
-from dbc.bus import EXIT_NO_BUS, BusUnavailable, open_bus
+from dbc.bus import open_bus
+from dbc.node_runtime import EXIT_USAGE, ArgumentParser, WatchedNotifier, add_rt_priority, write_json
 
-from .mil import MilResult, cost_config, load_cycle, run_mil
+from .mil import MilResult, run_mil
 from .progress import Progress
 from .results import RunRecord, summarize, summary_table, write_csv
+from .runfolder import RunFolder
 from .scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,35 +71,21 @@ def trip_prediction(scn: Scenario, out_dir: Path) -> Path:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "trip_prediction.csv"
-    build_plant(scn.plant, load_cycle(scn)).trip_profile.to_csv(path)
+    build_plant(scn.plant, scn.drive_cycle()).trip_profile.to_csv(path)
     return path
 
 
-def _sample_s(out: Path) -> float:
-    """The ECU's controller sample time, as the ECU recorded it."""
-    return float(json.loads((out / "ecu_summary.json").read_text())["sample_s"])
-
-
 def _ecu_cycle_times(sample_s: float) -> dict:
-    """The ECU's frames go out once per controller sample (the DBC says 1 s, the default)."""
+    """The ECU's frames go out once per controller sample (the DBC says 1 s, the PHEV default)."""
     return {"ECU_FAN_COMMAND": sample_s, "ECU_STATUS": sample_s, "ECU_DIAG": sample_s}
 
 
-# ------------------------------------------------------------------ in-process
+class NodeFailed(RigError):
+    """A node (plant or ECU) stopped with an error; its log is <name>.log in the run folder."""
 
-def _node_scenarios(scn: Scenario, channel: str):
-    """The two nodes' views of the scenario, moved onto a private virtual channel."""
-    from ecu_ctrl.node import EcuNodeScenario
-    from plant_sim.node import PlantNodeScenario
-
-    rig = replace(scn.rig, interface="virtual", channel=channel)
-    common = dict(name=scn.name, platform=scn.platform, cycle=scn.cycle, duration_s=scn.duration_s,
-                  controller=dict(scn.controller), rig=rig, control_model=scn.control_model)
-    pscn = PlantNodeScenario(plant=scn.plant, **common)
-    escn = EcuNodeScenario(plant=asdict(scn.plant), **common)
-    for s in (pscn, escn):
-        object.__setattr__(s, "base_dir", scn.base_dir)
-    return pscn, escn, rig
+    def __init__(self, name: str, rc: int | None, detail: str = ""):
+        super().__init__(f"the {name} process exited with status {rc}" + (f": {detail}" if detail else ""))
+        self.name, self.rc = name, rc
 
 
 class _Thread(threading.Thread):
@@ -107,7 +98,7 @@ class _Thread(threading.Thread):
     def run(self):
         try:
             self._target_fn(*self._args)
-        except BaseException as exc:       # noqa: BLE001 - re-raised by the launcher
+        except BaseException as exc:       # noqa: BLE001 - handed to the launcher, which re-raises it
             self.error = exc
 
 
@@ -116,24 +107,38 @@ def _ecu_priority(rt_priority: int) -> int:
     return max(rt_priority - 1, 1) if rt_priority else 0
 
 
+class _Recorder:
+    """The bus recorder: the launcher's own bus connection, every frame to ``bus.log``."""
+
+    def __init__(self, rig, path: Path):
+        self.bus = open_bus(rig)
+        self.writer = can.Logger(str(path))
+        self.notifier = WatchedNotifier(self.bus, [self.writer], timeout=0.05)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.writer.stop()
+        self.bus.shutdown()
+
+
+# ------------------------------------------------------------------ in-process
+
 def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                    rt_priority: int = 0) -> dict:
-    """Both nodes as threads on a private python-can ``virtual`` channel, plus the bus recorder."""
-    import can
-
-    from ecu_ctrl.node import EcuNode, build_controllers
+    """Both nodes as threads on a python-can ``virtual`` channel named as the scenario's bus
+    (vcan0: the logs carry the real channel name), plus the bus recorder."""
+    from ecu_ctrl.node import EcuNode, build_application
     from plant_sim.node import build_node
 
-    pscn, escn, rig = _node_scenarios(scn, f"btms-hil-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    ctrl, fallback = build_controllers(escn, trip_csv)
-    buses = [open_bus(rig) for _ in range(3)]
-    writer = can.Logger(str(out / "bus.log"))
-    recorder = can.Notifier(buses[2], [writer], timeout=0.05)
-    ecu = EcuNode(buses[1], ctrl, fallback=fallback, platform=scn.platform, realtime_factor=rig.realtime_factor,
+    rig = replace(scn.rig, interface="virtual")
+    f = replace(scn.file, rig=rig)
+    app = build_application(f, trip_csv)
+    recorder = _Recorder(rig, out / "bus.log")
+    buses = [open_bus(rig) for _ in range(2)]
+    ecu = EcuNode(buses[1], app, platform=scn.platform, realtime_factor=rig.realtime_factor,
                   timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
                   rt_priority=_ecu_priority(rt_priority))
-    plant = build_node(pscn, buses[0], out_dir=out, command_cycle_s=ctrl.sample_s, keep_rows=False,
-                       rt_priority=rt_priority)
+    plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority)
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)   # the plant thread must get the GIL within a fraction of its step
@@ -143,13 +148,14 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     try:
         ecu_th.start()
         if not ecu.ready.wait(READY_TIMEOUT_S) or ecu_th.error:
-            raise RuntimeError(f"the ECU did not start: {ecu_th.error!r}")
+            raise NodeFailed("ecu", None, repr(ecu_th.error))
         plant_th.start()
         bar = Progress(plant.n_steps, f"HIL {scn.name} (in-process)", enabled=progress)
         try:
             while plant_th.is_alive():
                 plant_th.join(0.5)
                 bar.update(plant.stats.steps - bar.n)
+                recorder.notifier.check()
                 if ecu_th.error:
                     break
         except KeyboardInterrupt:
@@ -163,8 +169,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
         ecu_stop.set()
         if ecu_th.ident:
             ecu_th.join(STOP_TIMEOUT_S)
-        recorder.stop()
-        writer.stop()
+        recorder.close()
         for b in buses:
             b.shutdown()
         sys.setswitchinterval(old_switch)
@@ -183,25 +188,6 @@ def _python_env() -> dict:
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
-
-
-def _wait_file(path: Path, proc: subprocess.Popen, name: str, timeout_s: float) -> None:
-    end = time.monotonic() + timeout_s
-    while not path.exists():
-        rc = proc.poll()
-        if rc is not None:
-            raise _NodeFailed(name, rc)
-        if time.monotonic() > end:
-            raise RuntimeError(f"the {name} process did not become ready within {timeout_s:.0f} s")
-        time.sleep(0.05)
-
-
-class _NodeFailed(RuntimeError):
-    """A node process (plant, ecu, recorder) exited with an error; its log is <name>.log."""
-
-    def __init__(self, name: str, rc: int):
-        super().__init__(f"the {name} process exited with status {rc}")
-        self.name, self.rc = name, rc
 
 
 def _stop(proc: subprocess.Popen | None) -> int | None:
@@ -226,47 +212,56 @@ def _last_time_s(path: Path) -> float:
             fh.seek(max(fh.tell() - 400, 0))
             lines = fh.read().decode(errors="replace").splitlines()
         return float(lines[-2 if len(lines) > 2 else -1].split(",")[0])
-    except (OSError, ValueError, IndexError):
+    except (OSError, ValueError, IndexError):     # the file is being written: no complete row yet
         return 0.0
+
+
+def _log_tail(out: Path, name: str) -> str:
+    log = out / f"{name}.log"
+    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+    return lines[-1] if lines else ""
 
 
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                   rt_priority: int = 0) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable)."""
     if scn.rig.interface == "virtual":
-        raise ConfigError(f"{scn.source}: rig.interface virtual connects threads of one process only; "
-                          f"use --in-process, or socketcan/a real CAN interface for two processes")
-    open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any process starts
+        raise ConfigError(f"{scn.source}: rig.interface: virtual connects threads of one process only "
+                          f"(allowed: socketcan or a real CAN interface for two processes, or --in-process)")
     py, env = sys.executable, _python_env()
     ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
     plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]
-    plant_cmd.append("--command-cycle")
-    rec_cmd = [py, "-m", "btms_hil.hil", scn.source, "--out", str(out), "--record-bus"]
     procs: dict[str, subprocess.Popen] = {}
-    logs = {n: (out / f"{n}.log").open("w") for n in ("recorder", "ecu", "plant")}
-    for f in ("ecu.ready", "bus.ready"):
-        (out / f).unlink(missing_ok=True)
+    logs = {n: (out / f"{n}.log").open("w") for n in ("ecu", "plant")}
+    (out / "ecu.ready").unlink(missing_ok=True)
 
     def start(name, cmd):
         procs[name] = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdin=subprocess.DEVNULL,
                                        stdout=logs[name], stderr=subprocess.STDOUT)
         return procs[name]
 
+    recorder = _Recorder(scn.rig, out / "bus.log")
     interrupted = False
     try:
-        _wait_file(out / "bus.ready", start("recorder", rec_cmd), "recorder", READY_TIMEOUT_S)
-        _wait_file(out / "ecu.ready", start("ecu", ecu_cmd), "ecu", READY_TIMEOUT_S)
-        plant_cmd.append((out / "ecu.ready").read_text().strip())      # the ECU's sample time
+        ecu = start("ecu", ecu_cmd)
+        end = time.monotonic() + READY_TIMEOUT_S
+        while not (out / "ecu.ready").exists():          # the ECU touches it after its first ECU_STATUS
+            if ecu.poll() is not None:
+                raise NodeFailed("ecu", ecu.returncode, _log_tail(out, "ecu"))
+            if time.monotonic() > end:
+                raise NodeFailed("ecu", None, f"not on the bus within {READY_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
         plant = start("plant", plant_cmd)
-        duration = load_cycle(scn).duration_s if not scn.duration_s else scn.duration_s
+        duration = scn.drive_cycle().duration_s if not scn.duration_s else scn.duration_s
         bar = Progress(int(max(duration, 1)), f"HIL {scn.name} (2 processes)", enabled=progress)
         try:
             while plant.poll() is None:
                 time.sleep(0.5)
                 bar.update(int(_last_time_s(out / "plant.csv")) - bar.n)
+                recorder.notifier.check()
                 if procs["ecu"].poll() is not None:
                     break
         except KeyboardInterrupt:
@@ -274,38 +269,17 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
         finally:
             bar.close()
     finally:
-        rcs = {name: _stop(procs.get(name)) for name in ("plant", "ecu", "recorder")}
+        rcs = {name: _stop(procs.get(name)) for name in ("plant", "ecu")}
+        recorder.close()
         for fh in logs.values():
             fh.close()
     if interrupted:
         raise KeyboardInterrupt
-    for name in ("plant", "ecu", "recorder"):
-        rc = rcs[name]
-        if rc not in (0, None):
-            raise _NodeFailed(name, rc)
+    for name in ("plant", "ecu"):
+        if rcs[name] not in (0, None):
+            raise NodeFailed(name, rcs[name], _log_tail(out, name))
     return {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
-            "commands": [shlex.join(c) for c in (rec_cmd, ecu_cmd, plant_cmd)]}
-
-
-def record_bus(scn: Scenario, out: Path) -> int:
-    """The bus recorder process: candump-format bus.log until SIGINT/SIGTERM."""
-    import can
-
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    bus = open_bus(scn.rig)
-    writer = can.Logger(str(out / "bus.log"))
-    notifier = can.Notifier(bus, [writer], timeout=0.05)
-    (out / "bus.ready").touch()
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        notifier.stop()
-        writer.stop()
-        bus.shutdown()
-    return 0
+            "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
 
 
 # ------------------------------------------------------------------ records and report
@@ -345,7 +319,7 @@ def hil_records(scn: Scenario, out: Path, mil: RunRecord) -> tuple[RunRecord, Ru
     grid = grid[grid <= tp[-1] + 1e-9]
     dt = np.diff(grid, append=grid[-1] + (grid[-1] - grid[-2] if grid.size > 1 else 1.0))
     by_step = {int(s): i for i, s in enumerate(e.get("step", [])) if e["meas_valid"][i] == 1}
-    sample_s = _sample_s(out)
+    sample_s = scn.command_period_s
     rec = RunRecord(f"HIL {scn.name}", temp_limit_c=mil.temp_limit_c, temp_ref_c=mil.temp_ref_c,
                     meta={"scenario": scn.source})
     for t, h in zip(grid, dt):
@@ -368,13 +342,16 @@ def _hil_summary(scn: Scenario, rec: RunRecord, fine: RunRecord, out: Path) -> d
     temp = fine.column("module_temp_c")
     t_fine = fine.column("time_s")
     grid = rec.column("time_s")
-    step = _sample_s(out)
+    step = scn.command_period_s
     temp_next = np.interp(grid + step, t_fine, temp)
     j = math.nan if scn.platform == "ev" else closed_loop_cost(temp_next, rec.column("fan_velocity_mps"),
-                                                               cost_config(scn))
+                                                               scn.score())
     s = summarize(rec, j)                       # on the MIL's grid, so both rows compare like for like
     plant = json.loads((out / "plant_summary.json").read_text())
     ecu = json.loads((out / "ecu_summary.json").read_text())
+    if ecu["sample_s"] != scn.command_period_s:
+        raise RigError(f"the ECU ran every {ecu['sample_s']} s, the scenario's command period is "
+                       f"{scn.command_period_s} s")
     s.update(round_trip_p50_ms=ecu["round_trip_p50_ms"], round_trip_p99_ms=ecu["round_trip_p99_ms"],
              round_trip_max_ms=ecu["round_trip_max_ms"], ecu_overruns=ecu["overruns"],
              fallback_samples=ecu["fallback_steps"], meas_invalid_steps=ecu["meas_invalid_steps"],
@@ -501,7 +478,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     write_csv(hil, out / "hil_timeseries.csv")
     table = summary_table([s_mil, s_hil], ev=ev, columns=TABLE_COLUMNS)
     rtf = scn.rig.realtime_factor
-    log = check_log(out / "bus.log", realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(_sample_s(out)))
+    log = check_log(out / "bus.log", realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(scn.command_period_s))
     note = IN_PROCESS_NOTE if run["mode"] == "in-process" else PROCESSES_NOTE.format(bus=run["bus"])
     diff = (f"MIL vs HIL maximum |T_HIL - T_MIL| = {cmp['max_abs_temp_diff_k']:.4f} K at t = "
             f"{cmp['max_abs_temp_diff_at_s']:.0f} s (RMS {cmp['rms_temp_diff_k']:.4f} K, mean |dV| "
@@ -512,7 +489,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     plot_mil_vs_hil(mil, fine, hil, out / "mil_vs_hil.png", title, ev)
     plot_timing(out, out / "timing.png", f"{scn.name}: rig timing ({rtf:g}x real time)")
     timing = [
-        ("controller", f"{mil_res.record.meta.get('controller', '?')}, sample {_sample_s(out):g} s"),
+        ("controller", f"{mil_res.record.meta.get('controller', '?')}, sample {scn.command_period_s:g} s"),
         ("plant step / real-time factor", f"{scn.plant.step_s:g} s / {rtf:g}x "
                                           f"(wall step {scn.plant.step_s / rtf * 1e3:.3f} ms)"),
         ("plant steps, overruns", f"{s_hil['plant_steps']}, {s_hil['plant_overruns']}"),
@@ -552,7 +529,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     (out / "report.md").write_text("\n".join(md))
     result = {"run": run, "mil": s_mil, "hil": s_hil, "comparison": cmp, "bus_log_ok": log.ok,
               "bus_log_problems": log.problems()}
-    (out / "hil.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+    write_json(out / "hil.json", result)
     print(summary_txt, end="")
     return result
 
@@ -565,11 +542,9 @@ class HilResult:
     report: dict = field(default_factory=dict)
 
 
-def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True,
-            rt_priority: int = 0) -> HilResult:
-    """The whole HIL experiment for one scenario; returns the report's numbers."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+def record_hil(scn: Scenario, out: Path, *, in_process: bool = False, progress: bool = True,
+               rt_priority: int = 0) -> dict:
+    """Steps 2-4: the trip prediction, the two nodes and the bus log in ``out``."""
     trip_csv = trip_prediction(scn, out)
     load0 = os.getloadavg()[0]
     run = (run_in_process if in_process else run_processes)(scn, out, trip_csv, progress=progress,
@@ -577,60 +552,76 @@ def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progres
     run["rt_priority"] = (f"SCHED_FIFO {rt_priority} (plant), {_ecu_priority(rt_priority)} (ECU)" if rt_priority
                           else "normal (SCHED_OTHER)")
     run["host_load"] = f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
+    write_json(out / "run.json", run)
+    return run
+
+
+def report_hil(scn: Scenario, out: Path, *, progress: bool = True) -> dict:
+    """Step 5: MIL of the same scenario and the report, for a recorded run in ``out``."""
+    run = json.loads((out / "run.json").read_text())
     mil_res = run_mil(scn, out / "mil", progress=progress)
-    return HilResult(out, write_report(scn, out, mil_res, run))
+    return write_report(scn, out, mil_res, run)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m btms_hil.hil", description=__doc__.splitlines()[0])
+def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True,
+            rt_priority: int = 0, force: bool = False) -> HilResult:
+    """The whole HIL experiment for one scenario in a run folder; returns the report's numbers."""
+    with RunFolder(Path(out), force=force) as folder:
+        record_hil(scn, folder.path, in_process=in_process, progress=progress, rt_priority=rt_priority)
+        report = report_hil(scn, folder.path, progress=progress)
+    return HilResult(folder.path, report)
+
+
+def main(argv=None, prog: str = "btms hil") -> int:
+    ap = ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     ap.add_argument("scenario", help="scenario YAML file or packaged name")
     ap.add_argument("--out", help="run folder (default runs/<time>_hil_<name>)")
+    ap.add_argument("--force", action="store_true", help="replace an existing run folder")
     ap.add_argument("--in-process", action="store_true",
                     help="both nodes as threads on python-can's virtual bus (hosts without vcan0)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
-    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="plant loop under SCHED_FIFO priority N, the ECU at N-1 (1..99; root or CAP_SYS_NICE)")
+    add_rt_priority(ap, "the plant loop (the ECU at N-1)")
     phase = ap.add_mutually_exclusive_group()
-    phase.add_argument("--prepare", action="store_true", help="(run-hil) validate and write trip_prediction.csv")
-    phase.add_argument("--record-bus", action="store_true", help="(run-hil) record bus.log until SIGINT")
-    phase.add_argument("--report", metavar="MODE", choices=("processes", "in-process"),
-                       help="(run-hil) run MIL and write the report for a finished HIL run")
+    phase.add_argument("--prepare", action="store_true",
+                       help="validate, check the bus and write trip_prediction.csv (split machines: btms ecu "
+                            "--trip-prediction)")
+    phase.add_argument("--no-report", action="store_true",
+                       help="record only (plant, ECU, bus log); --report-only writes the report later")
+    phase.add_argument("--report-only", action="store_true",
+                       help="run MIL and write the report for a run recorded with --no-report")
     args = ap.parse_args(argv)
+    out = None
     try:
         scn = load_scenario(args.scenario)
         out = Path(args.out) if args.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_hil_{scn.name}"
-        out.mkdir(parents=True, exist_ok=True)
+        if not args.in_process and not args.report_only:
+            open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any file
         if args.prepare:
-            path = trip_prediction(scn, out)
-            open_bus(scn.rig).shutdown()          # a missing bus is reported before anything starts
-            print(path)
+            out.mkdir(parents=True, exist_ok=True)
+            print(trip_prediction(scn, out))
             return 0
-        if args.record_bus:
-            return record_bus(scn, out)
-        if args.report:
-            run = {"mode": args.report, "bus": f"{scn.rig.interface}:{scn.rig.channel}"}
-            write_report(scn, out, run_mil(scn, out / "mil", progress=not args.quiet), run)
-            return 0
-        if args.rt_priority and not 1 <= args.rt_priority <= 99:
-            raise ConfigError(f"--rt-priority {args.rt_priority} is out of range (allowed: 1..99)")
-        run_hil(scn, out, in_process=args.in_process, progress=not args.quiet, rt_priority=args.rt_priority)
-        print(f"wrote {out}/report.md")
+        if args.report_only:
+            with RunFolder(out, resume=True) as folder:
+                report_hil(scn, folder.path, progress=not args.quiet)
+        elif args.no_report:
+            with RunFolder(out, force=args.force, keep_marker=True) as folder:
+                record_hil(scn, folder.path, in_process=args.in_process, progress=not args.quiet,
+                           rt_priority=args.rt_priority)
+        else:
+            run_hil(scn, out, in_process=args.in_process, progress=not args.quiet, rt_priority=args.rt_priority,
+                    force=args.force)
+        print(f"wrote {out}/" + ("" if args.no_report else "report.md"))
         return 0
-    except ConfigError as exc:
-        print(f"hil: {exc}", file=sys.stderr)
-        return 2
-    except BusUnavailable as exc:
-        print(f"hil: {exc}", file=sys.stderr)
-        return EXIT_NO_BUS
-    except _NodeFailed as exc:
-        log = out / f"{exc.name}.log"
-        tail = log.read_text().strip().splitlines()[-1:] if log.exists() else []
-        print(f"hil: {exc}" + (f": {tail[0]}" if tail else ""), file=sys.stderr)
-        return exc.rc if exc.rc in (2,) else 1
+    except NodeFailed as exc:
+        print(f"{prog}: {exc} (log: {out}/{exc.name}.log)", file=sys.stderr)
+        return EXIT_USAGE if exc.rc == EXIT_USAGE else 1
+    except BtmsError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
-        print("hil: interrupted; what was recorded so far is on disk", file=sys.stderr)
+        print(f"{prog}: interrupted; what was recorded so far is in {out} (marked INCOMPLETE)", file=sys.stderr)
         return 130
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m btms_hil.hil"))

@@ -10,17 +10,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ecu_ctrl.control_model import ControlModelParams
-from ecu_ctrl.controller import Command, Measurement
+from ecu_ctrl.application import EcuApplication, EcuInputs
 from ecu_ctrl.cost import closed_loop_cost
-from ecu_ctrl.nmpc_config import NmpcConfig
-from btms_schema import ConfigError
-from plant_sim.drive_cycles import DriveCycle, DriveCycleError, scenario_cycle
+from ecu_ctrl.preview import PerfectPreview
+from ecu_ctrl.registry import build_controller, fallback_spec
 from plant_sim.plant import build_plant
 
 from .progress import Progress
@@ -28,30 +26,18 @@ from .results import CsvStream, RunRecord, summarize
 from .scenario import Scenario
 
 
-def load_cycle(scn: Scenario) -> DriveCycle:
-    """The scenario's drive cycle (built-in name or CSV relative to the scenario), truncated."""
-    try:
-        return scenario_cycle(scn.cycle, scn.base_dir, scn.duration_s)
-    except DriveCycleError as exc:
-        raise ConfigError(f"{scn.source}: cycle: {exc}") from None
+def trip_preview(trip_profile) -> PerfectPreview:
+    """The trip prediction a perfect preview uses: the plant's 1 Hz load profile, exactly what
+    the HIL's ECU reads from trip_prediction.csv (written at full precision)."""
+    return PerfectPreview(trip_profile.time_s, trip_profile.current_a, trip_profile.traction_power_w)
 
 
-def control_model_params(scn: Scenario) -> ControlModelParams:
-    """The ECU's control-model parameters: the identified file if given, else the thesis's."""
-    return ControlModelParams.load(scn.resolve(scn.control_model)) if scn.control_model else ControlModelParams()
-
-
-def cost_config(scn: Scenario) -> NmpcConfig:
-    """The cost every controller of this scenario is scored with (the NMPC's settings)."""
-    keys = {f.name for f in fields(NmpcConfig)}
-    return NmpcConfig(**{k: v for k, v in scn.controller.items() if k in keys})
-
-
-def make_controller(scn: Scenario, trip_csv: Path | None):
-    """The scenario's controller with its preview provider (ECU side of the layering)."""
-    from ecu_ctrl.factory import make_controller as factory
-
-    return factory(scn.controller, control_model_params(scn), trip_csv)
+def ecu_application(scn: Scenario, trip: PerfectPreview | None, controller=None) -> EcuApplication:
+    """The scenario's ECU application -- the same object the ECU node runs.  ``controller``
+    replaces the scenario's controller (tests, benchmarks), with the scenario's fallback."""
+    if controller is None:
+        return EcuApplication.from_spec(scn.controller_spec, scn.control_model_params, trip)
+    return EcuApplication(controller, build_controller(fallback_spec(scn.controller_spec), scn.control_model_params))
 
 
 @dataclass
@@ -60,7 +46,6 @@ class MilResult:
     summary: dict
     out_dir: Path | None = None
     wall_s: float = 0.0
-    extras: dict = field(default_factory=dict)
 
 
 def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: float | None = None,
@@ -68,32 +53,22 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
     """Run one scenario closed loop.  ``plant_step_s`` defaults to the plant's step in the
     scenario if it is >= 0.1 s, else to 0.1 s (the plant's exact step is accurate at 1 s;
     MIL does not need the rig's 10 ms)."""
-    cycle = load_cycle(scn)
-    plant = build_plant(scn.plant, cycle)
+    plant = build_plant(scn.plant, scn.drive_cycle())
     out = Path(out_dir) if out_dir else None
-    trip_csv = None
     if out:
         out.mkdir(parents=True, exist_ok=True)
-        trip_csv = out / "trip_prediction.csv"
-        plant.trip_profile.to_csv(trip_csv)
-    if controller is None:
-        if trip_csv is None:
-            import tempfile
-
-            trip_csv = Path(tempfile.mkdtemp(prefix="btms_mil_")) / "trip_prediction.csv"
-            plant.trip_profile.to_csv(trip_csv)
-        controller = make_controller(scn, trip_csv)
-    controller.reset()
-    provider = getattr(controller, "preview_provider", None)
-    sample_s = float(controller.sample_s)
+        plant.trip_profile.to_csv(out / "trip_prediction.csv")
+    app = ecu_application(scn, trip_preview(plant.trip_profile), controller)
+    app.reset()
+    sample_s = app.sample_s
     h = plant_step_s or max(scn.plant.step_s, 0.1)
     sub = max(1, int(round(sample_s / h)))
     h = sample_s / sub
     n_samples = int(math.ceil(plant.duration_s / sample_s))
     ev = scn.platform == "ev"
-    cfg = cost_config(scn)
+    cfg = scn.score()
     rec = RunRecord(label or scn.name, temp_limit_c=cfg.temp_max_c, temp_ref_c=cfg.temp_ref_c,
-                    meta={"scenario": scn.source, "cycle": scn.cycle, "controller": controller.name})
+                    meta={"scenario": scn.source, "cycle": scn.cycle, "controller": app.name})
     stream = CsvStream(out / "timeseries.csv") if out else None
     bar = Progress(n_samples, f"MIL {rec.label}", enabled=progress)
     temp_next, vel = [], []
@@ -101,16 +76,15 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
     try:
         for _ in range(n_samples):
             m = plant.measurement()
-            meas = Measurement(m.time_s, m.module_temp_c, m.inlet_temp_c, m.soc)
-            preview = _preview(controller, provider, m, sample_s)
-            cmd: Command = controller.step(meas, preview)
+            y = app.step(EcuInputs(m.time_s, m.module_temp_c, m.inlet_temp_c, m.current_a, m.soc))
             for _ in range(sub):
-                plant.step(h, cmd.fan_velocity_mps, cmd.tempering_power_w)
+                plant.step(h, y.fan_velocity_mps, y.tempering_power_w)
+            applied = plant.measurement()
             row = dict(time_s=m.time_s, module_temp_c=m.module_temp_c, inlet_temp_c=m.inlet_temp_c,
-                       current_a=m.current_a, soc=m.soc, fan_velocity_mps=plant.measurement().fan_velocity_mps,
-                       tempering_power_w=plant.measurement().tempering_power_w, status=int(cmd.status),
-                       iterations=cmd.iterations, fallback=bool(cmd.fallback), turnaround_s=cmd.turnaround_s,
-                       cost=cmd.cost)
+                       current_a=m.current_a, soc=m.soc, fan_velocity_mps=applied.fan_velocity_mps,
+                       tempering_power_w=applied.tempering_power_w, mode=y.mode, status=int(y.status),
+                       iterations=y.iterations, fallback=y.fallback, solver_fallback=y.solver_fallback,
+                       turnaround_s=y.turnaround_s, cost=y.cost)
             rec.append(**row)
             if stream:
                 stream.write(row)
@@ -126,14 +100,3 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
     summary = summarize(rec, j)
     summary["wall_s"] = wall
     return MilResult(rec, summary, out, wall)
-
-
-def _preview(controller, provider, m, sample_s):
-    """The controller's preview window from its trip-prediction provider."""
-    from ecu_ctrl.controller import Preview
-
-    n = int(getattr(controller, "preview_samples", 0) or 0)
-    if provider is None or n <= 0:
-        return Preview()
-    provider.observe(m.time_s, current_a=m.current_a)
-    return provider.window(m.time_s, n, sample_s)

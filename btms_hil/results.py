@@ -19,7 +19,7 @@ import numpy as np
 #: columns of a run's time-series CSV, in order
 COLUMNS = (
     "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
-    "tempering_power_w", "status", "iterations", "fallback", "turnaround_s", "cost",
+    "tempering_power_w", "mode", "status", "iterations", "fallback", "solver_fallback", "turnaround_s", "cost",
 )
 
 

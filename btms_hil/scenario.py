@@ -1,81 +1,96 @@
-"""Scenario files: one YAML per experiment, validated on load.
+"""A scenario validated whole: the top level (btms_schema.scenario), the plant's section
+(plant_sim.config) and the controller's (ecu_ctrl.registry), before anything runs.
 
-    name: udds_nmpc
-    platform: phev            # phev | ev
-    cycle: udds               # built-in (udds, ftp75, us06, hwfet, 4xus06, calgary_vancouver, NxNAME)
-                              # or a CSV path (time_s,speed_mps[,grade]) relative to this file
-    duration_s: 0             # 0 = the whole cycle; else truncate (s)
-    plant:    {...}           # plant_sim.config.PlantConfig
-    controller: {type: nmpc, horizon: 20, ...}   # ecu_ctrl.factory (validated there)
-    rig:      {interface: socketcan, channel: vcan0, realtime_factor: 10}
-    control_model: null       # YAML of identified control-model parameters (default: thesis values)
-
-Every error names the file, the key and what is allowed; nothing falls back silently.
+Each section is parsed by the package that owns it; this module only composes them, so a
+rule lives in one place and every command (mil, hil, plant, ecu, sweep, campaign) validates
+a file the same way.  A packaged scenario is found by name ('udds_rule_based') from anywhere.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
-from btms_schema import ConfigError, from_mapping, load_yaml, spec
-from dbc.bus import BusConfig
-from plant_sim.config import PlantConfig
+from btms_schema import ConfigError
+from btms_schema.scenario import ScenarioFile, load_scenario_file, scenario_from_mapping
+from ecu_ctrl.control_model import ControlModelParams
+from ecu_ctrl.registry import ControllerSpec, load_control_model, parse_controller, score_config
+from plant_sim.config import PlantConfig, plant_config, plant_cycle
+from plant_sim.drive_cycles import DriveCycle
 
 PACKAGED_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
 @dataclass(frozen=True)
 class Scenario:
-    name: str = spec("scenario", doc="label used in file names and plots")
-    platform: str = spec("phev", choices=("phev", "ev"))
-    cycle: str = spec("udds", doc="built-in drive cycle name or CSV path")
-    duration_s: float = spec(0.0, range=(0.0, 1e6), doc="truncate the cycle (0 = whole cycle)")
-    plant: PlantConfig = spec(default_factory=PlantConfig)
-    controller: dict = spec(default_factory=lambda: {"type": "rule_based"})
-    rig: BusConfig = spec(default_factory=BusConfig)
-    control_model: str = spec("", doc="YAML of identified control-model parameters ('' = thesis eq. 3.21)")
-    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})  # not YAML keys:
-    base_dir: str = field(default=".", compare=False, metadata={"internal": True})         # where it came from
+    """A whole scenario: the file's top level plus each section parsed by its owner."""
 
-    def check(self) -> None:
-        if self.platform == "ev" and self.plant.model != "ev":
-            raise ValueError("platform ev needs plant.model: ev")
-        if self.platform == "phev" and self.plant.model == "ev":
-            raise ValueError("plant.model ev needs platform: ev")
+    file: ScenarioFile
+    plant: PlantConfig
+    controller_spec: ControllerSpec
+    control_model_params: ControlModelParams | None
+
+    # the top-level keys, read through (one definition: btms_schema.scenario.ScenarioFile)
+    name = property(lambda self: self.file.name)
+    platform = property(lambda self: self.file.platform)
+    cycle = property(lambda self: self.file.cycle)
+    duration_s = property(lambda self: self.file.duration_s)
+    rig = property(lambda self: self.file.rig)
+    control_model = property(lambda self: self.file.control_model)
+    source = property(lambda self: self.file.source)
+    base_dir = property(lambda self: self.file.base_dir)
+    controller = property(lambda self: dict(self.file.controller))     # the raw mapping (sweeps, reports)
+    command_period_s = property(lambda self: self.file.command_period_s)
 
     def resolve(self, path: str) -> Path:
-        """A path from the file, relative to the file's folder."""
-        p = Path(path)
-        return p if p.is_absolute() else Path(self.base_dir) / p
+        return self.file.resolve(path)
 
-    def with_controller(self, **changes) -> "Scenario":
-        return replace(self, controller={**self.controller, **changes})
+    def drive_cycle(self) -> DriveCycle:
+        return plant_cycle(self.file)
+
+    def score(self):
+        """NmpcConfig / EvNmpcConfig with the scenario's scoring keys (the cost of a run)."""
+        return score_config(self.controller_spec)
+
+    def with_file(self, data: dict) -> "Scenario":
+        """The same validation for a modified top-level mapping (sweeps, campaigns)."""
+        return validate(scenario_from_mapping(data, self.source, self.base_dir))
+
+    def mapping(self) -> dict:
+        """The scenario as a YAML-ready mapping (what a campaign or a run folder records)."""
+        from dataclasses import asdict
+
+        f = self.file
+        return {"name": f.name, "platform": f.platform, "cycle": f.cycle, "duration_s": f.duration_s,
+                "plant": dict(f.plant), "controller": dict(f.controller),
+                "rig": {k: v for k, v in asdict(f.rig).items() if v is not None},
+                "control_model": f.control_model}
+
+
+def validate(f: ScenarioFile) -> Scenario:
+    """Every section of a scenario file, by its owner; the cycle is loaded once to check it."""
+    scn = Scenario(f, plant_config(f), parse_controller(f), load_control_model(f))
+    plant_cycle(f)
+    return scn
+
+
+def resolve_path(path: str | Path) -> Path:
+    """A scenario file, or a packaged scenario's name."""
+    path = Path(path)
+    if not path.exists() and not path.suffix and "/" not in str(path):
+        packaged = PACKAGED_DIR / f"{path.name}.yaml"
+        if packaged.exists():
+            return packaged
+        known = ", ".join(p.stem for p in packaged_scenarios())
+        raise ConfigError(f"{path}: no such scenario file or packaged scenario (allowed: a YAML path or one of "
+                          f"{known})")
+    return path
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario file (a packaged name such as 'udds_rule_based' works too)."""
-    path = Path(path)
-    if not path.exists() and not path.suffix:
-        packaged = PACKAGED_DIR / f"{path.name}.yaml"
-        if packaged.exists():
-            path = packaged
-    data = load_yaml(path)
-    scn = from_mapping(Scenario, data, str(path))
-    scn = replace(scn, source=str(path), base_dir=str(path.resolve().parent))
-    validate_controller(scn)
-    return scn
-
-
-def validate_controller(scn: Scenario) -> None:
-    """The controller section is validated by the ECU's own factory (it owns those keys)."""
-    from ecu_ctrl.factory import ControllerSpecError, parse_controller_spec
-
-    try:
-        parse_controller_spec(scn.controller)
-    except (ControllerSpecError, ValueError) as exc:
-        raise ConfigError(f"{scn.source}: controller: {exc}") from None
+    return validate(load_scenario_file(resolve_path(path)))
 
 
 def packaged_scenarios() -> list[Path]:
-    """The packaged scenario files (control_model*.yaml beside them are ECU parameter files)."""
-    return sorted(p for p in PACKAGED_DIR.glob("*.yaml") if not p.name.startswith("control_model"))
+    """The packaged scenario files."""
+    return sorted(PACKAGED_DIR.glob("*.yaml"))

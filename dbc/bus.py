@@ -2,53 +2,35 @@
 
 Both processes open their bus through :func:`open_bus`, so moving the ECU from
 ``vcan0`` to a real ``can0`` or a USB adapter is a change of ``interface`` and
-``channel`` in the scenario, not of code (python-can's ``can.Bus(interface=...,
-channel=...)`` habit).  A missing SocketCAN device is reported in one line that
-says how to create it; callers exit with status 2.
+``channel`` in the scenario's ``rig:`` section (btms_schema.scenario.RigConfig), not of
+code (python-can's ``can.Bus(interface=..., channel=...)`` habit).  A missing SocketCAN
+device is reported in one line that says how to create it; callers exit with status 2.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import can
 
-from btms_schema import spec
+from btms_schema.errors import RigError
+from btms_schema.scenario import RigConfig
 
 #: exit status of a node whose bus is missing
 EXIT_NO_BUS = 2
 
+BusConfig = RigConfig          # the name the nodes used before the schema had one home
 
-class BusUnavailable(RuntimeError):
+
+class BusUnavailable(RigError):
     """The configured CAN bus cannot be opened (message says how to fix it)."""
 
 
-@dataclass(frozen=True)
-class BusConfig:
-    """``rig:`` section of a scenario: where the two processes meet, and how fast time runs."""
-
-    interface: str = spec("socketcan", doc="any python-can interface: socketcan, virtual, pcan, kvaser, slcan, ...")
-    channel: str = spec("vcan0", doc="bus channel, e.g. vcan0, can0")
-    bitrate: int = spec(0, range=(0, 8_000_000), doc="bit rate for real hardware (0 = leave as configured)")
-    realtime_factor: float = spec(1.0, range=(0.1, 1000.0),
-                                  doc="plant/ECU clock speed-up, the same in both processes")
-    command_timeout_cycles: float = spec(3.0, range=(1.0, 100.0),
-                                         doc="a frame older than this many cycle times is invalid")
-
-    def check(self) -> None:
-        valid = getattr(can, "VALID_INTERFACES", None) or can.interfaces.VALID_INTERFACES
-        if self.interface not in valid:
-            raise ValueError(f"rig.interface {self.interface!r} is not a python-can interface "
-                             f"(choose one of: {', '.join(sorted(valid))})")
-
-
-def open_bus(cfg: BusConfig, **kwargs) -> can.BusABC:
+def open_bus(cfg: RigConfig, **kwargs) -> can.BusABC:
     """Open the configured bus; raise BusUnavailable with a how-to line if it is missing."""
     extra = dict(kwargs)
     if cfg.bitrate:
         extra["bitrate"] = cfg.bitrate
     try:
         return can.Bus(interface=cfg.interface, channel=cfg.channel, **extra)
-    except (OSError, can.CanError, ValueError) as exc:
+    except (OSError, can.CanError, ValueError) as exc:   # python-can raises these for a missing device
         if cfg.interface == "socketcan":
             raise BusUnavailable(
                 f"CAN bus {cfg.channel} is not available ({exc}); create it with "

@@ -4,17 +4,61 @@ not import each other), and holds no physics and no control.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 
-from btms_schema import ConfigError
+from btms_schema import ConfigError, RigError
+
+#: exit status of every command for a user error (bad scenario, option or missing bus)
+EXIT_USAGE = 2
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with the project's message shape: one line ``PROG: problem``, exit 2."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def rt_priority_arg(text: str) -> int:
+    """``--rt-priority N``: SCHED_FIFO priority 1..99 (0 = normal scheduling)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:20]!r} is not an integer (allowed: 1..99)") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{value} is out of range (allowed: 1..99)")
+    return value
+
+
+def add_rt_priority(ap: argparse.ArgumentParser, who: str = "the loop") -> None:
+    ap.add_argument("--rt-priority", type=rt_priority_arg, default=0, metavar="N",
+                    help=f"run {who} under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
+
+
+class WatchedNotifier(can.Notifier):
+    """A python-can Notifier whose receive thread is watched: ``check()`` (called by the node
+    every cycle) raises RigError once the thread has died, instead of the node running on
+    without input."""
+
+    def check(self) -> None:
+        exc = getattr(self, "exception", None)
+        if exc is not None:
+            raise RigError(f"the CAN receive thread stopped: {type(exc).__name__}: {exc}") from exc
+        threads = getattr(self, "_readers", [])
+        if not self.stopped and any(isinstance(t, threading.Thread) and not t.is_alive() for t in threads):
+            raise RigError("the CAN receive thread stopped without an exception")
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -69,3 +113,22 @@ def pct_ms(values, q: float) -> float:
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q) * 1e3) if a.size else math.nan
+
+
+def json_safe(obj):
+    """Strict JSON values: NaN and infinities become null (bare NaN is not JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    return obj
+
+
+def write_json(path: Path, obj) -> None:
+    import json
+
+    path.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False, default=str) + "\n")

@@ -49,11 +49,30 @@ class ControlModelParams:
 
     @classmethod
     def load(cls, path: str | Path) -> "ControlModelParams":
-        data = yaml.safe_load(Path(path).read_text()) or {}
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"{path}: unknown control-model parameter(s) {sorted(unknown)}")
-        return cls(**data)
+        """Read a parameter file; a missing, malformed or physically impossible one is a
+        ConfigError naming the file and the parameter (the NMPC would otherwise fall back on
+        every sample without a word)."""
+        from btms_schema import from_mapping, load_yaml
+
+        data = load_yaml(path, what="control-model file")
+        for key in ("a4", "a5"):       # .nan = "no fan-off branch" (the three-parameter model)
+            if isinstance(data.get(key), float) and np.isnan(data[key]):
+                del data[key]
+        return from_mapping(cls, data, str(path))
+
+    def check(self) -> None:
+        from btms_schema import ConfigError
+
+        rules = (("a1", self.a1 > 0, "> 0 (Joule heating)"), ("a2", self.a2 > 0, "> 0 (forced convection)"),
+                 ("a3", self.a3 <= 0, "<= 0 (outlet below module temperature)"),
+                 ("m", 0 < self.m <= 2, "(0, 2] (Reynolds exponent)"), ("n_cells", 1 <= self.n_cells <= 1000, "1..1000"))
+        for key, ok, allowed in rules:
+            value = getattr(self, key)
+            if not (np.isfinite(value) and ok):
+                raise ConfigError(f"{key}: {value!r} is out of range (allowed: {allowed})")
+        if np.isfinite(self.a4) != np.isfinite(self.a5) or (np.isfinite(self.a4) and not (self.a4 > 0 and self.a5 > 0)):
+            raise ConfigError(f"a4: a4 = {self.a4!r} and a5 = {self.a5!r} must both be > 0 (the fan-off branch) "
+                              f"or both left out (allowed: both > 0, or neither)")
 
 
 def _lmtd_factor(velocity_mps, a3):

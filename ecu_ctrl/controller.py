@@ -70,8 +70,13 @@ class Controller(abc.ABC):
 
     #: controller sample time (s)
     sample_s: float = 1.0
-    #: short name used in logs, plots and the DBC mode value table
+    #: short name used in logs and plots
     name: str = "controller"
+    #: the DBC's ControllerMode value sent with this controller's commands
+    mode: str = "OFF"
+    #: samples of preview each step wants (0: none) and where they come from (window/observe)
+    preview_samples: int = 0
+    preview_provider = None
 
     def reset(self) -> None:  # pragma: no cover - stateless controllers
         """Forget internal state (warm start, integrator, hysteresis)."""

@@ -194,6 +194,7 @@ class DpController(Controller):
     """
 
     name = "dp"
+    mode = "DP_SCHEDULE"
 
     def __init__(self, cfg: NmpcConfig, params: ControlModelParams, preview_provider,
                  start_time_s: float | None = None, n_steps: int | None = None,

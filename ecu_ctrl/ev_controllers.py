@@ -31,56 +31,64 @@ from typing import NamedTuple
 
 import numpy as np
 
+from btms_schema import ConfigError, check_fields, spec
+
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
+from .nmpc_config import MAX_SAMPLE_S
 from .ev_model import EvModelParams, casadi_step, current_a, step_euler
 from .nmpc import map_status, solver_options
 from .pid import ANTI_WINDUP, PidCore, simc_pi_integrating
 
 
 @dataclass(frozen=True)
-class EvNmpcConfig:
-    horizon: int = 10                 # N_p (samples)
-    control_horizon: int = 0          # N_c; 0 = N_p
-    sample_s: float = 40.0            # controller sample (s), see module docstring
-    lam: float = 1.0                  # tracking weight lambda (1/K^2)
-    gam: float = 10.0                 # SOC weight gamma
-    temp_ref_c: float = 25.0
-    temp_min_c: float = 25.0          # X (soft)
-    temp_max_c: float = 40.0
-    soc_min: float = 0.3
-    soc_max: float = 0.9
-    soft_bound_weight: float = 1e2    # rho_T (1/K^2)
-    soc_bound_weight: float = 1e4     # rho_SOC
-    p_max_w: float = 1000.0           # U = [0, 1000] W
-    max_iter: int = 100
-    tol: float = 1e-8
-    shooting: str = "single"          # single | multiple
-    solver: str = "ipopt"             # ipopt | sqp
+class EvScore:
+    """The cost every EV controller is scored with (eq. 4.29), and its sample time (the
+    scenario's ``rig.command_period_s``, not a controller key)."""
+
+    sample_s: float = spec(40.0, range=(0.0, MAX_SAMPLE_S), open_range=(True, False), internal=True,
+                           doc="controller sample (s), see module docstring")
+    lam: float = spec(1.0, range=(0.0, None), doc="tracking weight lambda (1/K^2)")
+    gam: float = spec(10.0, range=(0.0, None), doc="SOC weight gamma")
+    temp_ref_c: float = spec(25.0, range=(-40.0, 80.0))
+    temp_min_c: float = spec(25.0, range=(-40.0, 80.0), doc="X (soft)")
+    temp_max_c: float = spec(40.0, range=(-40.0, 80.0))
+    soc_min: float = spec(0.3, range=(0.0, 1.0))
+    soc_max: float = spec(0.9, range=(0.0, 1.0))
+    soft_bound_weight: float = spec(1e2, range=(0.0, None), doc="rho_T (1/K^2)")
+    soc_bound_weight: float = spec(1e4, range=(0.0, None), doc="rho_SOC")
+
+    def check(self) -> None:
+        if not self.temp_min_c < self.temp_max_c:
+            raise ConfigError(f"temp_min_c: {self.temp_min_c} must be below temp_max_c = {self.temp_max_c} "
+                              f"(allowed: < temp_max_c)")
+        if not self.soc_min < self.soc_max:
+            raise ConfigError(f"soc_min: {self.soc_min} must be below soc_max = {self.soc_max} "
+                              f"(allowed: 0 <= soc_min < soc_max <= 1)")
+
+
+@dataclass(frozen=True)
+class EvNmpcConfig(EvScore):
+    horizon: int = spec(10, range=(1, 2000), doc="N_p (samples)")
+    control_horizon: int = spec(0, range=(0, 2000), doc="N_c; 0 = N_p")
+    p_max_w: float = spec(1000.0, range=(0.0, 1e5), open_range=(True, False), doc="U = [0, 1000] W")
+    max_iter: int = spec(100, range=(1, 100000))
+    tol: float = spec(1e-8, range=(0.0, 1.0), open_range=(True, True))
+    shooting: str = spec("single", choices=("single", "multiple"))
+    solver: str = spec("ipopt", choices=("ipopt", "sqp"))
 
     @property
     def n_c(self) -> int:
         return self.control_horizon if self.control_horizon > 0 else self.horizon
 
+    def check(self) -> None:
+        super().check()
+        if self.control_horizon > self.horizon:
+            raise ConfigError(f"control_horizon: {self.control_horizon} exceeds horizon = {self.horizon} "
+                              f"(allowed: 0..horizon)")
+
     def validate(self) -> None:
-        checks = [
-            ("horizon", 1 <= self.horizon <= 2000, "1..2000"),
-            ("control_horizon", 0 <= self.control_horizon <= self.horizon, f"0..horizon ({self.horizon})"),
-            ("sample_s", 0 < self.sample_s <= 600, "(0, 600] s"),
-            ("lam", self.lam >= 0, ">= 0"),
-            ("gam", self.gam >= 0, ">= 0"),
-            ("temp_min_c", self.temp_min_c < self.temp_max_c, "< temp_max_c"),
-            ("soc_min", 0 <= self.soc_min < self.soc_max <= 1, "0 <= soc_min < soc_max <= 1"),
-            ("soft_bound_weight", self.soft_bound_weight >= 0, ">= 0"),
-            ("soc_bound_weight", self.soc_bound_weight >= 0, ">= 0"),
-            ("p_max_w", 0 < self.p_max_w <= 1e5, "(0, 1e5] W"),
-            ("max_iter", self.max_iter >= 1, ">= 1"),
-            ("tol", 0 < self.tol < 1, "(0, 1)"),
-            ("shooting", self.shooting in ("single", "multiple"), "single | multiple"),
-            ("solver", self.solver in ("ipopt", "sqp"), "ipopt | sqp"),
-        ]
-        for key, ok, allowed in checks:
-            if not ok:
-                raise ValueError(f"ev_nmpc.{key} = {getattr(self, key)!r} is out of range (allowed: {allowed})")
+        """The rules of the field metadata and check(), for a config built in code."""
+        check_fields(self, "ev_nmpc")
 
 
 def ev_stage_cost(temp_c, soc, cfg: EvNmpcConfig):
@@ -146,6 +154,7 @@ class EvNmpc(Controller):
     and the traction preview are parameters; the decision variable is in kW (scaling)."""
 
     name = "ev_nmpc"
+    mode = "NMPC"
 
     def __init__(self, cfg: EvNmpcConfig, params: EvModelParams):
         cfg.validate()
@@ -267,6 +276,7 @@ class EvPidController(Controller):
     """Direct-acting PI heater: P_temp = Kc e + I, e = T_ref - T, limited to [0, p_max_w]."""
 
     name = "ev_pid"
+    mode = "PID"
 
     def __init__(self, kp_w_per_k: float, ti_s: float, setpoint_c: float = 25.0, p_max_w: float = 5000.0,
                  sample_s: float = 40.0, anti_windup: str = "back_calculation"):
@@ -311,6 +321,7 @@ class EvRuleBasedController(Controller):
     ``off_temp_c``.  Not in the thesis (it has no EV rule); the ECU's safe fallback."""
 
     name = "ev_rule_based"
+    mode = "RULE_BASED"
 
     def __init__(self, on_temp_c: float = 24.0, off_temp_c: float = 25.0, power_w: float = 1000.0,
                  sample_s: float = 40.0):
@@ -448,6 +459,7 @@ class EvDpController(Controller):
     step, from the measured T0 and SOC0)."""
 
     name = "ev_dp"
+    mode = "DP_SCHEDULE"
 
     def __init__(self, cfg: EvNmpcConfig, params: EvModelParams, preview_provider,
                  start_time_s: float | None = None, n_steps: int | None = None,

@@ -538,6 +538,8 @@ class FastNmpc(Controller):
     them); None disables it (raw C/GMRES).
     """
 
+    mode = "NMPC"
+
     def __init__(self, cfg: NmpcConfig, params: ControlModelParams, *, backend: str | None = None,
                  gmres_kmax: int = 10, dummy_weight: float = 1e-3, zeta: float | None = None,
                  cg_reinit_rel: float | None = 1e-6):

@@ -165,6 +165,7 @@ class Nmpc(Controller):
     """CasADi NMPC of the PHEV module fan (single/multiple shooting, IPOPT/SQP)."""
 
     name = "nmpc"
+    mode = "NMPC"
 
     def __init__(self, cfg: NmpcConfig, params: ControlModelParams):
         cfg.validate()

@@ -29,55 +29,67 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from btms_schema import ConfigError, check_fields, spec
+
+MAX_SAMPLE_S = 600.0
+
 
 @dataclass(frozen=True)
-class NmpcConfig:
-    horizon: int = 10               # prediction horizon N_p (samples)
-    control_horizon: int = 0        # N_c (samples); 0 means N_c = N_p
-    sample_s: float = 1.0           # controller sample time (s)
-    lam: float = 10.0               # tracking weight w1 (lambda)
-    gam: float = 0.001              # fan-effort weight w2 (gamma)
-    cost: str = "tracking"          # "tracking" (eq. 4.26) | "adaptive" (eqs. 4.27-4.28)
-    adaptive_a: float = 1.0         # a of eq. 4.28
-    adaptive_b: float = 1.0         # b of eq. 4.28
-    temp_ref_c: float = 25.0        # T_ref
-    temp_min_c: float = 25.0        # X lower bound (soft)
-    temp_max_c: float = 40.0        # X upper bound (soft)
-    soft_bound_weight: float = 1e4  # rho
-    temp_act_c: float = 25.0        # activation temperature T_act
-    v_min_mps: float = 0.1          # epsilon: lower input bound while active (V=0 is the fan-off branch)
-    v_max_mps: float = 24.0         # V_max (existing Prius fan, thesis section 3.1.4)
-    max_iter: int = 100             # solver iteration limit per sample
-    tol: float = 1e-8               # solver tolerance
-    shooting: str = "single"        # CasADi: "single" | "multiple" (full discretisation)
-    solver: str = "ipopt"           # "ipopt" | "sqp" | "fast" | "rti" | "cgmres"
+class PhevScore:
+    """The cost every PHEV controller is scored with (eq. 4.26 / 4.27-4.28), so that a sweep can
+    score a thermostat run with the NMPC's weights; and the controller's sample time, which is
+    the ECU_FAN_COMMAND period of the scenario (``rig.command_period_s``), never a controller key."""
+
+    sample_s: float = spec(1.0, range=(0.0, MAX_SAMPLE_S), open_range=(True, False), internal=True,
+                           doc="controller sample time (s) = rig.command_period_s")
+    lam: float = spec(10.0, range=(0.0, None), doc="tracking weight w1 (lambda)")
+    gam: float = spec(0.001, range=(0.0, None), doc="fan-effort weight w2 (gamma)")
+    cost: str = spec("tracking", choices=("tracking", "adaptive"), doc="eq. 4.26 | eqs. 4.27-4.28")
+    adaptive_a: float = spec(1.0, range=(0.0, None), doc="a of eq. 4.28")
+    adaptive_b: float = spec(1.0, range=(0.0, None), doc="b of eq. 4.28")
+    temp_ref_c: float = spec(25.0, range=(-40.0, 80.0), doc="T_ref")
+    temp_min_c: float = spec(25.0, range=(-40.0, 80.0), doc="X lower bound (soft)")
+    temp_max_c: float = spec(40.0, range=(-40.0, 80.0), doc="X upper bound (soft)")
+    soft_bound_weight: float = spec(1e4, range=(0.0, None), doc="rho")
+
+    def check(self) -> None:
+        if not self.temp_min_c < self.temp_max_c:
+            raise ConfigError(f"temp_min_c: {self.temp_min_c} must be below temp_max_c = {self.temp_max_c} "
+                              f"(allowed: < temp_max_c)")
+
+
+@dataclass(frozen=True)
+class NmpcConfig(PhevScore):
+    """Settings of every NMPC backend (the field metadata holds each rule once)."""
+
+    horizon: int = spec(10, range=(1, 5000), doc="prediction horizon N_p (samples)")
+    control_horizon: int = spec(0, range=(0, 5000), doc="N_c (samples); 0 means N_c = N_p")
+    temp_act_c: float = spec(25.0, range=(-40.0, 80.0), doc="activation temperature T_act")
+    v_min_mps: float = spec(0.1, range=(0.0, 300.0), open_range=(True, False),
+                            doc="epsilon: lower input bound while active (V = 0 is the fan-off branch)")
+    v_max_mps: float = spec(24.0, range=(0.0, 300.0), open_range=(True, False),
+                            doc="V_max (existing Prius fan, thesis section 3.1.4)")
+    max_iter: int = spec(100, range=(1, 100000), doc="solver iteration limit per sample")
+    tol: float = spec(1e-8, range=(0.0, 1.0), open_range=(True, True), doc="solver tolerance")
+    shooting: str = spec("single", choices=("single", "multiple"), doc="CasADi: single | multiple (full discretisation)")
+    solver: str = spec("ipopt", choices=("ipopt", "sqp", "fast", "rti", "cgmres"))
 
     @property
     def n_c(self) -> int:
         return self.control_horizon if self.control_horizon > 0 else self.horizon
 
+    def check(self) -> None:
+        super().check()
+        if self.control_horizon > self.horizon:
+            raise ConfigError(f"control_horizon: {self.control_horizon} exceeds horizon = {self.horizon} "
+                              f"(allowed: 0..horizon)")
+        if not self.v_min_mps < self.v_max_mps:
+            raise ConfigError(f"v_min_mps: {self.v_min_mps} must be below v_max_mps = {self.v_max_mps} "
+                              f"(allowed: (0, v_max_mps))")
+
     def validate(self) -> None:
-        """Raise ValueError naming the setting and its allowed range."""
-        checks = [
-            ("horizon", 1 <= self.horizon <= 5000, "1..5000"),
-            ("control_horizon", 0 <= self.control_horizon <= self.horizon, f"0..horizon ({self.horizon})"),
-            ("sample_s", 0 < self.sample_s <= 600, "(0, 600] s"),
-            ("lam", self.lam >= 0, ">= 0"),
-            ("gam", self.gam >= 0, ">= 0"),
-            ("cost", self.cost in ("tracking", "adaptive"), "tracking | adaptive"),
-            ("temp_min_c", self.temp_min_c < self.temp_max_c, "< temp_max_c"),
-            ("soft_bound_weight", self.soft_bound_weight >= 0, ">= 0"),
-            ("v_min_mps", 0 < self.v_min_mps < self.v_max_mps, f"(0, v_max_mps={self.v_max_mps})"),
-            ("v_max_mps", 0 < self.v_max_mps <= 300, "(0, 300] m/s"),
-            ("max_iter", self.max_iter >= 1, ">= 1"),
-            ("tol", 0 < self.tol < 1, "(0, 1)"),
-            ("shooting", self.shooting in ("single", "multiple"), "single | multiple"),
-            ("solver", self.solver in ("ipopt", "sqp", "fast", "rti", "cgmres"),
-             "ipopt | sqp | fast | rti | cgmres"),
-        ]
-        for key, ok, allowed in checks:
-            if not ok:
-                raise ValueError(f"nmpc.{key} = {getattr(self, key)!r} is out of range (allowed: {allowed})")
+        """The rules of the field metadata and check(), for a config built in code."""
+        check_fields(self, "nmpc")
 
 
 def fallback_velocity(cfg: NmpcConfig, temp0_c: float, shifted_plan) -> float:

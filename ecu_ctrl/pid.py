@@ -150,6 +150,7 @@ class PidController(Controller):
     """Reverse-acting PI(D) on the module temperature, fan velocity in [0, V_max]."""
 
     name = "pid"
+    mode = "PID"
 
     def __init__(self, kp: float, ti_s: float, td_s: float = 0.0, setpoint_c: float = 25.0,
                  v_max_mps: float = 24.0, sample_s: float = 1.0,

@@ -18,6 +18,7 @@ class RuleBasedController(Controller):
     """Thermostat with hysteresis: on at ``on_temp_c``, off at ``off_temp_c``."""
 
     name = "rule_based"
+    mode = "RULE_BASED"
 
     def __init__(self, on_temp_c: float = 35.0, off_temp_c: float = 33.0,
                  v_on_mps: float = 24.0, sample_s: float = 1.0):
@@ -51,6 +52,7 @@ class AlwaysOnController(Controller):
     """Fan at a constant velocity all the time."""
 
     name = "always_on"
+    mode = "ALWAYS_ON"
 
     def __init__(self, velocity_mps: float = 24.0, sample_s: float = 1.0):
         if not (0 < velocity_mps <= 300):

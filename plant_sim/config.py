@@ -1,9 +1,14 @@
-"""The plant's part of a scenario file (validated on load)."""
+"""The plant's part of a scenario file (validated on load): the ``plant:`` section, and the
+drive cycle the plant runs.  Only this package parses them (btms_schema.scenario holds the
+top-level keys)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from btms_schema import spec
+from btms_schema import ConfigError, from_mapping, spec
+from btms_schema.scenario import ScenarioFile
+
+from .drive_cycles import DriveCycle, DriveCycleError, scenario_cycle
 
 
 @dataclass(frozen=True)
@@ -31,7 +36,26 @@ class PlantConfig:
 
     def check(self) -> None:
         if self.model != "ev" and not 0.2 <= self.initial_soc <= 0.9:
-            raise ValueError(f"initial_soc = {self.initial_soc} is out of range for the Prius Plug-in "
-                             f"(allowed: 0.2 .. 0.9, the powertrain's SOC window)")
+            raise ConfigError(f"initial_soc: {self.initial_soc} is out of range for the Prius Plug-in "
+                              f"(allowed: 0.2 .. 0.9, the powertrain's SOC window)")
         if self.safe_fan_mps > self.fan_max_mps:
-            raise ValueError(f"safe_fan_mps = {self.safe_fan_mps} exceeds fan_max_mps = {self.fan_max_mps}")
+            raise ConfigError(f"safe_fan_mps: {self.safe_fan_mps} exceeds fan_max_mps = {self.fan_max_mps} "
+                              f"(allowed: <= fan_max_mps)")
+
+
+def plant_config(scn: ScenarioFile) -> PlantConfig:
+    """The scenario's ``plant:`` section, validated, and consistent with its ``platform``."""
+    cfg = from_mapping(PlantConfig, scn.plant, scn.where("plant"))
+    if (scn.platform == "ev") != (cfg.model == "ev"):
+        raise ConfigError(f"{scn.where('plant.model')}: {cfg.model!r} does not fit platform {scn.platform} "
+                          f"(allowed: ev for platform ev; high_fidelity | autonomie for phev)")
+    return cfg
+
+
+def plant_cycle(scn: ScenarioFile) -> DriveCycle:
+    """The scenario's drive cycle (built-in name or CSV relative to the file), truncated to
+    ``duration_s``: the one rule the plant node, MIL and the trip prediction share."""
+    try:
+        return scenario_cycle(scn.cycle, scn.base_dir, scn.duration_s)
+    except DriveCycleError as exc:
+        raise ConfigError(f"{scn.where('cycle')}: {exc}") from None

@@ -1,6 +1,6 @@
 """The real-time plant process of the rig (the thesis's DS1006, section 5.2.2).
 
-    python -m plant_sim.node SCENARIO --out DIR
+    btms plant SCENARIO --out DIR
 
 :class:`PlantNode` integrates the plant at a fixed step against ABSOLUTE deadlines
 (deadline_k = t0 + k * step_s / realtime_factor; it sleeps to the next deadline, so
@@ -31,8 +31,6 @@ because command ages are bus-timestamp differences.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import sys
 import threading
@@ -43,13 +41,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from btms_schema import ConfigError, from_mapping, load_yaml, spec
+from btms_schema import BtmsError, ConfigError
+from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
-from dbc.node_runtime import CsvRows, install_stop_handlers, pct_ms, set_realtime_priority
-from dbc.bus import EXIT_NO_BUS, BusConfig, BusUnavailable, open_bus
+from dbc.bus import open_bus
+from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, WatchedNotifier, add_rt_priority,
+                              install_stop_handlers, pct_ms, set_realtime_priority, write_json)
 
-from .config import PlantConfig
-from .drive_cycles import DriveCycle, DriveCycleError, scenario_cycle
+from .config import PlantConfig, plant_config, plant_cycle
 from .plant import build_plant
 
 COMMAND = "ECU_FAN_COMMAND"
@@ -60,6 +59,8 @@ ROW_MESSAGE = "PLANT_MEASUREMENTS"          # one CSV row per cycle of this fram
 HORIZON_SPACING_M = 100.0                   # electronic-horizon profile point spacing
 HORIZON_POINTS = 10                         # points ahead the TRIP_HORIZON frames cycle through
 _COUNT_MAX = 65535
+#: exit status of a plant run that never applied one command of the ECU (safe fan throughout)
+EXIT_NO_COMMAND = 3
 
 CSV_COLUMNS = (
     "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
@@ -67,59 +68,6 @@ CSV_COLUMNS = (
     "safe_fan_active", "cmd_timeout_active", "cmd_reject_count", "overruns", "lateness_max_ms",
     "actuation_delay_s", "wall_s",
 )
-
-
-@dataclass(frozen=True)
-class PlantNodeScenario:
-    """The plant's view of a scenario file: the keys of btms_hil.scenario.Scenario, with the
-    plant's sections validated here and the ECU's (controller, control_model) only typed."""
-
-    name: str = spec("scenario")
-    platform: str = spec("phev", choices=("phev", "ev"))
-    cycle: str = spec("udds")
-    duration_s: float = spec(0.0, range=(0.0, 1e6))
-    plant: PlantConfig = spec(default_factory=PlantConfig)
-    controller: dict = spec(default_factory=lambda: {"type": "rule_based"})
-    rig: BusConfig = spec(default_factory=BusConfig)
-    control_model: str = spec("")
-    base_dir: str = field(default=".", init=False, compare=False)   # the file's folder, not a key
-
-    def check(self) -> None:
-        if (self.platform == "ev") != (self.plant.model == "ev"):
-            raise ValueError(f"platform {self.platform} does not match plant.model {self.plant.model} "
-                             f"(platform ev needs plant.model: ev, phev needs a PHEV model)")
-
-    @property
-    def command_cycle_s(self) -> float:
-        """Period of ECU_FAN_COMMAND: the controller's sample time.  The plant cannot import
-        the ECU's factory, so it takes controller.sample_s from the file, else (PHEV) the DBC's
-        GenMsgCycleTime of 1 s, which is the PHEV controllers' default.  The EV controllers'
-        default differs (40 s), so an EV scenario without controller.sample_s needs
-        --command-cycle (the launchers always pass it).  The command timeout is 3 of these."""
-        value = self.controller.get("sample_s")
-        if value is None:
-            if self.platform == "ev":
-                raise ConfigError("platform ev: the plant needs the ECU's command period; give "
-                                  "controller.sample_s in the scenario or --command-cycle SECONDS")
-            return cycle_time_s(COMMAND)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 600:
-            raise ConfigError(f"controller.sample_s = {value!r} is out of range (allowed: (0, 600] s)")
-        return float(value)
-
-
-def load_plant_scenario(path: str | Path) -> PlantNodeScenario:
-    path = Path(path)
-    scn = from_mapping(PlantNodeScenario, load_yaml(path), str(path))
-    object.__setattr__(scn, "base_dir", str(path.resolve().parent))
-    return scn
-
-
-def load_cycle(scn: PlantNodeScenario) -> DriveCycle:
-    """The scenario's drive cycle, truncated to duration_s (as the MIL runner does)."""
-    try:
-        return scenario_cycle(scn.cycle, scn.base_dir, scn.duration_s)
-    except DriveCycleError as exc:
-        raise ConfigError(f"cycle: {exc}") from None
 
 
 # ------------------------------------------------------------------------- records
@@ -163,8 +111,6 @@ class PlantNode:
                  realtime_factor: float = 1.0, command_cycle_s: float | None = None,
                  timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
                  clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0):
-        if not (math.isfinite(realtime_factor) and realtime_factor > 0):
-            raise ValueError(f"realtime_factor = {realtime_factor!r}: must be finite and > 0")
         self.bus, self.plant, self.cfg = bus, plant, cfg
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -272,7 +218,7 @@ class PlantNode:
         stop = stop_event or threading.Event()
         if self.rt_priority:
             set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
-        notifier = can.Notifier(self.bus, [self.monitor], timeout=0.05)
+        notifier = self._notifier = WatchedNotifier(self.bus, [self.monitor], timeout=0.05)
         writer = CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
             self._loop(stop, writer)
@@ -298,6 +244,8 @@ class PlantNode:
         for k in range(self.n_steps + 1):
             if stop.is_set():
                 return
+            if k % 100 == 0:
+                self._notifier.check()
             deadline = t0 + k * wall_step
             now = clock()
             if now < deadline:
@@ -379,65 +327,56 @@ class PlantNode:
         st.cmd_rejects = self.monitor.rejects(COMMAND)
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            (self.out_dir / "plant_summary.json").write_text(json.dumps(st.__dict__, indent=1) + "\n")
+            write_json(self.out_dir / "plant_summary.json", st.__dict__)
 
 
 # ---------------------------------------------------------------------------- main
 
-def build_node(scn: PlantNodeScenario, bus: can.BusABC, out_dir=None, command_cycle_s: float | None = None,
-               **kwargs) -> PlantNode:
-    """The scenario's plant on its cycle, ready to run on ``bus``; ``command_cycle_s`` is the
-    ECU's command period (default: from the scenario, see PlantNodeScenario.command_cycle_s)."""
-    plant = build_plant(scn.plant, load_cycle(scn))
-    cycle = command_cycle_s or scn.command_cycle_s
-    return PlantNode(bus, plant, scn.plant, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
-                     command_cycle_s=cycle, timeout_cycles=scn.rig.command_timeout_cycles,
+def build_node(scn: ScenarioFile, bus: can.BusABC, out_dir=None, **kwargs) -> PlantNode:
+    """The scenario's plant on its cycle, ready to run on ``bus``; the ECU's command period is
+    the scenario's ``rig.command_period_s`` (the same key the ECU reads)."""
+    cfg = plant_config(scn)
+    plant = build_plant(cfg, plant_cycle(scn))
+    return PlantNode(bus, plant, cfg, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
+                     command_cycle_s=scn.command_period_s, timeout_cycles=scn.rig.command_timeout_cycles,
                      out_dir=out_dir, **kwargs)    # the cycle is already truncated to duration_s
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m plant_sim.node",
-                                 description="Real-time plant process of the BTMS HIL rig.")
+def main(argv=None, prog: str = "btms plant") -> int:
+    ap = ArgumentParser(prog=prog, description="Real-time plant process of the BTMS HIL rig.")
     ap.add_argument("scenario", help="scenario YAML file")
-    ap.add_argument("--out", default=".", help="folder for plant.csv and plant_summary.json")
-    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="run the loop under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
-    ap.add_argument("--command-cycle", type=float, metavar="SECONDS",
-                    help="the ECU's command period (default: controller.sample_s, else 1 s for the PHEV)")
+    ap.add_argument("--out", required=True, help="folder for plant.csv and plant_summary.json")
+    add_rt_priority(ap)
     args = ap.parse_args(argv)
+    stop = threading.Event()
+    install_stop_handlers(stop)
     try:
-        if args.command_cycle is not None and not 0 < args.command_cycle <= 600:
-            raise ConfigError(f"--command-cycle = {args.command_cycle:g} is out of range (allowed: (0, 600] s)")
-        if args.rt_priority and not 1 <= args.rt_priority <= 99:
-            raise ConfigError(f"--rt-priority {args.rt_priority} is out of range (allowed: 1..99)")
-        scn = load_plant_scenario(args.scenario)
-        cycle = args.command_cycle or scn.command_cycle_s
-        stop = threading.Event()
-        install_stop_handlers(stop)
+        scn = load_scenario_file(args.scenario)
+        plant_config(scn)                    # the plant's section, before the bus is touched
         bus = open_bus(scn.rig)
-    except ConfigError as exc:
-        print(f"plant: {exc}", file=sys.stderr)
-        return 2
-    except BusUnavailable as exc:
-        print(f"plant: {exc}", file=sys.stderr)
-        return EXIT_NO_BUS
+    except BtmsError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        node = build_node(scn, bus, out_dir=args.out, command_cycle_s=cycle, keep_rows=False,
-                          rt_priority=args.rt_priority)
-        print(f"plant: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
+        node = build_node(scn, bus, out_dir=args.out, keep_rows=False, rt_priority=args.rt_priority)
+        print(f"{prog}: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
               f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
         st = node.run(stop)
     except ConfigError as exc:
-        print(f"plant: {exc}", file=sys.stderr)
-        return 2
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     finally:
         bus.shutdown()
-    print(f"plant: {'finished' if st.finished else 'stopped'} at t = {st.plant_time_s:g} s; overruns "
+    print(f"{prog}: {'finished' if st.finished else 'stopped'} at t = {st.plant_time_s:g} s; overruns "
           f"{st.overruns}, lateness p50/p99/max {st.lateness_p50_ms:.3f}/{st.lateness_p99_ms:.3f}/"
           f"{st.lateness_max_ms:.3f} ms, command rejects {sum(st.cmd_rejects.values())}",
           file=sys.stderr, flush=True)
+    if st.commands_applied == 0 and st.steps > 0:
+        print(f"{prog}: no command of the ECU was ever applied: the safe fan ran on every step "
+              f"(is the ECU on {scn.rig.interface}:{scn.rig.channel}?)", file=sys.stderr, flush=True)
+        return EXIT_NO_COMMAND
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m plant_sim.node"))

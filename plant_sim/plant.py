@@ -56,7 +56,7 @@ class TripProfile:
     def to_csv(self, path) -> None:
         data = np.column_stack([self.time_s, self.current_a, self.traction_power_w])
         np.savetxt(path, data, delimiter=",", header="time_s,current_a,traction_power_w",
-                   comments="", fmt="%.6g")
+                   comments="", fmt="%.17g")   # full precision: MIL and the HIL's ECU use the same numbers
 
 
 def _zoh_index(time_s: float, n: int) -> int:

@@ -4,5 +4,5 @@ name: ftp75_ev_nmpc
 platform: ev
 cycle: ftp75
 plant: {model: ev, ambient_temp_c: 15.0, initial_temp_c: 21.0, initial_soc: 0.8, tempering_mode: heating}
-controller: {type: ev_nmpc, horizon: 10, sample_s: 40.0, lam: 1.0, gam: 10.0, p_max_w: 1000.0}
+controller: {type: ev_nmpc, horizon: 10, lam: 1.0, gam: 10.0, p_max_w: 1000.0}
 rig: {interface: socketcan, channel: vcan0, realtime_factor: 20.0}
