@@ -10,12 +10,12 @@ affordable and state the solver in the table.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
+
+from dbc.node_runtime import ArgumentParser
 
 from .mil import run_mil
 from .progress import Progress
@@ -54,14 +54,16 @@ def _ipopt_affordable(cycle: str, horizon: int) -> bool:
 
 def run_sweep(base: Scenario, rows, solver: str | None, out_dir: Path, duration_s: float = 0.0,
               progress: bool = True):
-    results = []
-    bar = Progress(len(rows), "sweep (Table 5.1)", enabled=progress)
-    for i, ((cycle, horizon, w1, w2, vmax), thesis_ta) in enumerate(rows):
+    results, scenarios = [], []
+    for i, ((cycle, horizon, w1, w2, vmax), thesis_ta) in enumerate(rows):     # every row validated first
         algo = solver or ("ipopt" if _ipopt_affordable(cycle, horizon) else "fast")
         ctrl = {"type": "nmpc", "solver": algo, "horizon": int(horizon), "lam": float(w1), "gam": float(w2),
                 "v_max_mps": float(vmax)}
-        scn = replace(base, name=f"{i + 1:02d}_{cycle}_N{horizon}_w{w1}_{w2}_V{vmax}_{algo}", cycle=cycle,
-                      controller=ctrl, duration_s=duration_s)
+        data = dict(base.mapping(), name=f"{i + 1:02d}_{cycle}_N{horizon}_w{w1}_{w2}_V{vmax}_{algo}",
+                    cycle=cycle, controller=ctrl, duration_s=duration_s)
+        scenarios.append((base.with_file(data), algo, cycle, horizon, w1, w2, vmax, thesis_ta))
+    bar = Progress(len(rows), "sweep (Table 5.1)", enabled=progress)
+    for scn, algo, cycle, horizon, w1, w2, vmax, thesis_ta in scenarios:
         res = run_mil(scn, out_dir / scn.name, progress=False)
         ta = res.record.column("turnaround_s")
         s = res.summary
@@ -93,7 +95,7 @@ def format_table(results) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms sweep", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms sweep", description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="udds_nmpc", help="scenario whose plant and rig sections the rows use")
     ap.add_argument("--solver", choices=("ipopt", "sqp", "fast", "rti", "cgmres"),
                     help="use this solver for every row (default: ipopt where affordable, else fast)")

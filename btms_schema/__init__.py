@@ -285,4 +285,8 @@ def from_mapping(cls, data: dict, where: str, *, moved: dict[str, str] | None = 
 
 def fmt_range(rng, lo_open: bool = False, hi_open: bool = False) -> str:
     lo, hi = rng
-    return f"{'(' if lo_open else ''}{'-inf' if lo is None else lo} .. {'inf' if hi is None else hi}{')' if hi_open else ''}"
+    if not (lo_open or hi_open):
+        return f"{'-inf' if lo is None else lo} .. {'inf' if hi is None else hi}"
+    left = "" if lo is None else f"{lo} {'<' if lo_open else '<='} "
+    right = "" if hi is None else f" {'<' if hi_open else '<='} {hi}"
+    return f"{left}value{right}"

@@ -222,7 +222,7 @@ class DpController(Controller):
         self.n_steps = int(n_steps)
         self.velocity_set = default_velocity_set(cfg) if velocity_set_mps is None else np.asarray(velocity_set_mps)
         self.n_nodes = n_nodes
-        self.mode = mode
+        self.dp_mode = mode
         self.reset()
 
     def reset(self) -> None:
@@ -235,7 +235,7 @@ class DpController(Controller):
         prev = self.provider.window(self.start_time_s, self.n_steps, self.cfg.sample_s)
         self.tables = _DpTables(prev.current_a, meas.inlet_temp_c, meas.module_temp_c, self.cfg,
                                 self.params, self.velocity_set, self.n_nodes)
-        if self.mode == "schedule":
+        if self.dp_mode == "schedule":
             res_t = meas.module_temp_c
             sched = np.empty(self.n_steps)
             tab = self.tables
@@ -254,7 +254,7 @@ class DpController(Controller):
             self._prepare(meas)
         k = int(round((meas.time_s - self.start_time_s) / self.cfg.sample_s))
         k = max(k, 0)
-        if self.mode == "schedule":
+        if self.dp_mode == "schedule":
             v = float(self.schedule[min(k, self.n_steps - 1)])
         else:
             v = float(self.tables.v[self.tables.best_input(meas.module_temp_c, k)])

@@ -171,7 +171,7 @@ class Nmpc(Controller):
         cfg.validate()
         if cfg.solver not in ("ipopt", "sqp"):
             raise ValueError(f"nmpc.solver = {cfg.solver!r} is out of range for ecu_ctrl.nmpc.Nmpc "
-                             f"(allowed: ipopt | sqp; use ecu_ctrl.factory for fast | rti | cgmres)")
+                             f"(allowed: ipopt | sqp; use ecu_ctrl.registry for fast | rti | cgmres)")
         self.cfg = cfg
         self.params = params
         self.sample_s = cfg.sample_s

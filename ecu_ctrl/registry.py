@@ -325,7 +325,7 @@ def parse_controller_mapping(data, where: str, platform: str, sample_s: float) -
         raise ConfigError(f"{join_key(where, 'type')}: {ctype} is a {entry.platform.upper()} controller, "
                           f"the scenario's platform is {platform} (allowed: {allowed})")
     rest = {k: v for k, v in data.items() if k != "type"}
-    settings = from_mapping(entry.config, rest, f"{where} ({ctype})" if ": " in where else where,
+    settings = from_mapping(entry.config, rest, where,
                             moved={"velocity_mps": "v_max_mps (the fan's velocity)"}, sample_s=sample_s)
     return ControllerSpec(ctype, settings)
 

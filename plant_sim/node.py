@@ -371,7 +371,7 @@ def main(argv=None, prog: str = "btms plant") -> int:
           f"{st.overruns}, lateness p50/p99/max {st.lateness_p50_ms:.3f}/{st.lateness_p99_ms:.3f}/"
           f"{st.lateness_max_ms:.3f} ms, command rejects {sum(st.cmd_rejects.values())}",
           file=sys.stderr, flush=True)
-    if st.commands_applied == 0 and st.steps > 0:
+    if st.commands_applied == 0 and st.finished:
         print(f"{prog}: no command of the ECU was ever applied: the safe fan ran on every step "
               f"(is the ECU on {scn.rig.interface}:{scn.rig.channel}?)", file=sys.stderr, flush=True)
         return EXIT_NO_COMMAND

@@ -1,4 +1,4 @@
-"""Benchmarks (rule-based, always-on, PID), the NMPC against them, and the controller factory.
+"""Benchmarks (rule-based, always-on, PID), the NMPC against them, and the controller registry.
 
 The plant is the control-oriented model (eq. 3.19) at the controller sample; the
 current profiles are built here (no drive-cycle files needed).
@@ -12,7 +12,9 @@ import pytest
 
 from ecu_ctrl.control_model import ControlModelParams, step_euler
 from ecu_ctrl.controller import Measurement, Preview, SolverStatus
-from ecu_ctrl.factory import ControllerSpecError, make_controller, parse_controller_spec
+from btms_schema import ConfigError
+from ecu_ctrl.preview import PerfectPreview
+from ecu_ctrl.registry import REGISTRY, build_controller, parse_controller_mapping
 from ecu_ctrl.nmpc import Nmpc
 from ecu_ctrl.nmpc_config import NmpcConfig
 from ecu_ctrl.pid import PidController, linearise_phev, simc_pi_first_order
@@ -174,69 +176,85 @@ def _run_preview(cfg, cur, n, dt):
     return np.array(temps), np.array(vel)
 
 
-# ------------------------------------------------------------------ factory
+# ------------------------------------------------------------------ registry
 
-def _trip_csv(tmp_path, n=200):
-    path = tmp_path / "trip.csv"
+def _trip(n=200):
     t = np.arange(float(n))
-    np.savetxt(path, np.column_stack([t, 30 + 10 * np.sin(t / 10), 5000 + 1000 * np.sin(t / 7)]),
-               delimiter=",", header="time_s,current_a,traction_power_w", comments="")
-    return path
+    return PerfectPreview(t, 30 + 10 * np.sin(t / 10), 5000 + 1000 * np.sin(t / 7))
 
 
-def test_factory_builds_every_type(tmp_path):
-    trip = _trip_csv(tmp_path)
+def _spec(mapping, platform=None, sample_s=None):
+    platform = platform or REGISTRY[mapping.get("type", "rule_based")].platform if mapping.get("type") in REGISTRY \
+        else platform or "phev"
+    return parse_controller_mapping(mapping, "s.yaml: controller", platform,
+                                    sample_s or (40.0 if platform == "ev" else 1.0))
+
+
+def test_registry_builds_every_type_with_its_mode():
     cases = {
-        "rule_based": ({"v_max_mps": 24.0}, "RuleBasedController"),
-        "always_on": ({"velocity_mps": 12.0}, "AlwaysOnController"),
-        "pid": ({"setpoint_c": 33.0, "lam": 10.0}, "PidController"),
-        "nmpc": ({"solver": "ipopt", "shooting": "single", "horizon": 10}, "Nmpc"),
-        "dp": ({"dp_levels": 8, "dp_nodes": 41}, "DpController"),
-        "ev_nmpc": ({"horizon": 5}, "EvNmpc"),
-        "ev_pid": ({}, "EvPidController"),
-        "ev_dp": ({}, "EvDpController"),
-        "ev_rule_based": ({}, "EvRuleBasedController"),
+        "rule_based": ({"v_max_mps": 24.0}, "RuleBasedController", "RULE_BASED"),
+        "always_on": ({"v_max_mps": 12.0}, "AlwaysOnController", "ALWAYS_ON"),
+        "pid": ({"setpoint_c": 33.0, "lam": 10.0}, "PidController", "PID"),
+        "nmpc": ({"solver": "ipopt", "shooting": "single", "horizon": 10}, "Nmpc", "NMPC"),
+        "dp": ({"dp_levels": 8, "dp_nodes": 41}, "DpController", "DP_SCHEDULE"),
+        "ev_nmpc": ({"horizon": 5}, "EvNmpc", "NMPC"),
+        "ev_pid": ({}, "EvPidController", "PID"),
+        "ev_dp": ({}, "EvDpController", "DP_SCHEDULE"),
+        "ev_rule_based": ({}, "EvRuleBasedController", "RULE_BASED"),
     }
-    for ctype, (extra, cls) in cases.items():
-        ctrl = make_controller({"type": ctype, **extra}, ControlModelParams(), trip)
-        assert type(ctrl).__name__ == cls
-        assert hasattr(ctrl, "preview_provider") and hasattr(ctrl, "preview_samples")
-    nm = make_controller({"type": "nmpc", "horizon": 10, "preview": {"mode": "smoothed", "tau_s": 60}}, None, None)
+    assert set(cases) == set(REGISTRY)
+    for ctype, (extra, cls, mode) in cases.items():
+        spec = _spec({"type": ctype, **extra})
+        ctrl = build_controller(spec, None, _trip())
+        assert type(ctrl).__name__ == cls and ctrl.mode == mode
+        assert ctrl.sample_s == spec.sample_s == (40.0 if ctype.startswith("ev_") else 1.0)
+    nm = build_controller(_spec({"type": "nmpc", "horizon": 10, "preview": {"mode": "smoothed", "tau_s": 60}}))
     assert type(nm.preview_provider).__name__ == "SmoothedPreview" and nm.preview_samples == 10
-    # a step through the factory-made NMPC with its own provider
     prev = nm.preview_provider.window(0.0, nm.preview_samples, nm.sample_s)
     assert nm.step(Measurement(0.0, 30.0, 25.0), prev).status in (SolverStatus.OK, SolverStatus.INACTIVE)
 
 
-def test_factory_fast_backend_is_the_other_module(tmp_path):
-    ctrl = make_controller({"type": "nmpc", "solver": "fast", "horizon": 10}, ControlModelParams(),
-                           _trip_csv(tmp_path))
+def test_registry_sample_time_is_the_command_period():
+    """The controller's sample time comes from the scenario's command period, never a controller key."""
+    assert build_controller(_spec({"type": "nmpc", "horizon": 5}, sample_s=2.0), None, _trip()).sample_s == 2.0
+    with pytest.raises(ConfigError, match=r"controller\.sample_s: unknown key"):
+        _spec({"type": "nmpc", "sample_s": 2.0})
+
+
+def test_registry_fast_backend_is_the_other_module():
+    ctrl = build_controller(_spec({"type": "nmpc", "solver": "fast", "horizon": 10}), ControlModelParams(), _trip())
     assert type(ctrl).__module__ == "ecu_ctrl.fast_nmpc"
 
 
 @pytest.mark.parametrize("spec,needle", [
-    ({"type": "nmpc", "horizon": 0}, "horizon"),
-    ({"type": "nmpc", "horizn": 10}, "horizn"),
-    ({"type": "nmpc", "solver": "newton"}, "solver"),
-    ({"type": "rule_based", "v_max_mps": "fast"}, "v_max_mps"),
-    ({"type": "rule_based", "on_temp_c": 30.0}, "off_temp_c"),
-    ({"type": "always_on", "velocity_mps": -1.0}, "velocity_mps"),
-    ({"type": "pid", "anti_windup": "magic"}, "anti_windup"),
-    ({"type": "pid", "kp": 1.0}, "ti_s"),
-    ({"type": "nmpc", "preview": "oracle"}, "preview"),
-    ({"type": "nmpc", "zeta": 1.0}, "zeta"),
-    ({"type": "ev_nmpc", "p_max_w": -5.0}, "p_max_w"),
-    ({"type": "ev_nmpc", "v_max_mps": 24.0}, "v_max_mps"),
-    ({"type": "warp_drive"}, "type"),
+    ({"type": "nmpc", "horizon": 0}, r"controller\.horizon: 0 is out of range \(allowed: 1 \.\. 5000\)"),
+    ({"type": "nmpc", "horizn": 10}, r"controller\.horizn: unknown key \(did you mean 'horizon'\?\)"),
+    ({"type": "nmpc", "horizon": 20.0}, r"controller\.horizon: expected an integer"),
+    ({"type": "nmpc", "solver": "newton"}, r"controller\.solver: 'newton' is not allowed \(allowed: ipopt"),
+    ({"type": "rule_based", "v_max_mps": "fast"}, r"controller\.v_max_mps: expected a number"),
+    ({"type": "rule_based", "on_temp_c": 30.0}, r"controller: off_temp_c: 33.0 must be below on_temp_c"),
+    ({"type": "always_on", "v_max_mps": -1.0}, r"controller\.v_max_mps: -1.0 is out of range"),
+    ({"type": "always_on", "velocity_mps": 5.0}, r"controller\.velocity_mps: unknown key \(allowed: v_max_mps"),
+    ({"type": "pid", "anti_windup": "magic"}, r"controller\.anti_windup: 'magic' is not allowed"),
+    ({"type": "pid", "kp": 1.0}, r"give both kp and ti_s"),
+    ({"type": "nmpc", "preview": "oracle"}, r"controller: preview: 'oracle' is not allowed"),
+    ({"type": "nmpc", "preview": {"mode": "smoothed", "tau": 5}}, r"controller\.preview\.tau: unknown key"),
+    ({"type": "nmpc", "zeta": 1.0}, r"zeta: applies to solver fast \| rti \| cgmres only"),
+    ({"type": "nmpc", "solver": "cgmres", "zeta": 5.0}, r"zeta: 5.0 is out of range \(allowed: \(0, 1/sample_s"),
+    ({"type": "ev_nmpc", "p_max_w": -5.0}, r"controller\.p_max_w: -5.0 is out of range"),
+    ({"type": "ev_nmpc", "v_max_mps": 24.0}, r"controller\.v_max_mps: unknown key"),
+    ({"type": "ev_nmpc"}, r"controller\.type: ev_nmpc is a EV controller, the scenario's platform is phev"),
+    ({"type": "warp_drive"}, r"controller\.type: 'warp_drive' is not allowed \(allowed: rule_based \|"),
 ])
-def test_factory_rejects_bad_specs_naming_the_key(spec, needle, tmp_path):
-    with pytest.raises(ControllerSpecError, match=needle):
-        make_controller(spec, ControlModelParams(), _trip_csv(tmp_path))
+def test_registry_rejects_bad_specs_naming_file_key_and_allowed(spec, needle):
+    platform = "ev" if spec["type"].startswith("ev_") and "p_max_w" in spec or "v_max_mps" in spec \
+        and spec["type"] == "ev_nmpc" else "phev"
+    with pytest.raises(ConfigError, match=r"^s\.yaml: " + needle if needle.startswith("controller") else needle):
+        parse_controller_mapping(spec, "s.yaml: controller", platform, 1.0)
 
 
-def test_factory_needs_a_trip_profile_for_perfect_preview_and_dp():
-    with pytest.raises(ControllerSpecError, match="trip"):
-        make_controller({"type": "nmpc"}, ControlModelParams(), None)
-    with pytest.raises(ControllerSpecError, match="trip"):
-        make_controller({"type": "dp"}, ControlModelParams(), None)
-    assert parse_controller_spec({"type": "nmpc", "horizon": 20.0})["horizon"] == 20
+def test_registry_needs_a_trip_profile_for_perfect_preview_and_dp():
+    with pytest.raises(ConfigError, match="trip"):
+        build_controller(_spec({"type": "nmpc"}), ControlModelParams(), None)
+    with pytest.raises(ConfigError, match="trip"):
+        build_controller(_spec({"type": "dp"}), ControlModelParams(), None)

@@ -1,6 +1,6 @@
 """The CAN rig on python-can's `virtual` bus: plant and ECU nodes as threads of this process.
 
-Everything real runs: the plant physics, the ECU's controllers from the factory, the DBC codec,
+Everything real runs: the plant physics, the ECU application and its controllers, the DBC codec,
 python-can's Notifier/virtual bus.  The tests act as the other node only where a fault must be
 injected (corrupt frames, a silent ECU, a failing solver); the checks read the frames on the bus
 the way a third node would (dbc.MessageMonitor), not the nodes' internals.
@@ -21,13 +21,17 @@ import can
 import numpy as np
 import pytest
 
-from btms_hil.hil import _node_scenarios, read_csv, run_hil
+from dataclasses import replace
+
+from btms_hil.hil import read_csv, run_hil
 from btms_hil.mil import run_mil
 from btms_hil.scenario import Scenario, load_scenario
 from dbc import Packer, check_log, e2e_crc, load_database
+from ecu_ctrl.application import EcuApplication
 from ecu_ctrl.controller import Command, Controller, SolverStatus
-from ecu_ctrl.node import EcuNode, EcuNodeScenario, build_controllers
-from plant_sim.node import PlantNode, PlantNodeScenario, build_node
+from ecu_ctrl.node import EcuNode, build_application
+from ecu_ctrl.registry import build_controller, fallback_spec
+from plant_sim.node import PlantNode, build_node
 
 ROOT = Path(__file__).resolve().parents[1]
 DB = load_database()
@@ -113,12 +117,16 @@ def rig():
     r.close()
 
 
-def nodes(scn: Scenario, rig: Rig, trip_csv: Path, tmp_path: Path):
-    pscn, escn, _ = _node_scenarios(scn, rig.channel)
-    ctrl, fallback = build_controllers(escn, trip_csv)
-    ecu = EcuNode(rig.bus(), ctrl, fallback=fallback, realtime_factor=scn.rig.realtime_factor,
+def node_file(scn: Scenario, rig: Rig):
+    """The scenario file both nodes read, moved onto the test's private virtual channel."""
+    return replace(scn.file, rig=replace(scn.file.rig, interface="virtual", channel=rig.channel))
+
+
+def nodes(scn: Scenario, rig: Rig, trip_csv: Path, tmp_path: Path, app: EcuApplication | None = None):
+    f = node_file(scn, rig)
+    ecu = EcuNode(rig.bus(), app or build_application(f, trip_csv), realtime_factor=scn.rig.realtime_factor,
                   out_dir=tmp_path / "ecu")
-    plant = build_node(pscn, rig.bus(), out_dir=tmp_path / "plant")
+    plant = build_node(f, rig.bus(), out_dir=tmp_path / "plant")
     return plant, ecu
 
 
@@ -178,8 +186,7 @@ def test_full_loop_aligned_commands_applied_and_close_to_mil(tmp_path, rig):
 
 def _plant_alone(tmp_path, rig, *, duration_s=30.0, command_cycle_s=1.0):
     scn = load_scenario(write_scenario(tmp_path, duration_s=duration_s, initial_temp_c=30.0))
-    pscn, _, _ = _node_scenarios(scn, rig.channel)
-    return build_node(pscn, rig.bus()), scn
+    return build_node(node_file(scn, rig), rig.bus()), scn
 
 
 def _wait_plant_time(node: PlantNode, t_s: float, timeout_s: float = 20.0):
@@ -289,6 +296,7 @@ class _FailingSolver(Controller):
     NMPC reports when IPOPT fails: status FAILED, fallback=True); otherwise a fixed command."""
 
     name = "nmpc_failing"
+    mode = "NMPC"
     sample_s = 1.0
 
     def __init__(self, fail_at_s):
@@ -302,10 +310,9 @@ class _FailingSolver(Controller):
 
 def test_solver_failure_uses_rule_based_fallback_and_reports_it(tmp_path, rig):
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0, initial_temp_c=36.0))
-    pscn, escn, _ = _node_scenarios(scn, rig.channel)
-    _, fallback = build_controllers(escn, trip_csv_for(scn, tmp_path))
-    ecu = EcuNode(rig.bus(), _FailingSolver({3, 4}), fallback=fallback, realtime_factor=RTF)
-    plant = build_node(pscn, rig.bus())
+    app = EcuApplication(_FailingSolver({3, 4}), build_controller(fallback_spec(scn.controller_spec)))
+    ecu = EcuNode(rig.bus(), app, realtime_factor=RTF)
+    plant = build_node(node_file(scn, rig), rig.bus())
     th, stop = rig.start(ecu.run)
     assert ecu.ready.wait(10)
     plant.run()
@@ -353,9 +360,8 @@ def test_ecu_rejects_corrupt_measurements_and_withholds_the_command(tmp_path, ri
     """Plant frames with a bad CRC are rejected and counted (ECU_DIAG.MeasRejectCount); once the
     last valid measurement is 3 cycles old the ECU reports MeasTimeoutActive and sends no command."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
-    _, escn, _ = _node_scenarios(scn, rig.channel)
-    ctrl, fallback = build_controllers(escn, trip_csv_for(scn, tmp_path))
-    ecu = EcuNode(rig.bus(), ctrl, fallback=fallback, realtime_factor=RTF)
+    ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
+                  realtime_factor=RTF)
     th, stop = rig.start(ecu.run)
     assert ecu.ready.wait(10)
     fake = _FakePlant(rig.bus())
@@ -407,9 +413,11 @@ def test_node_without_bus_says_how_to_create_it_and_exits_2(tmp_path, module):
 def test_node_with_bad_scenario_names_the_key_and_exits_2(tmp_path, module):
     scn = write_scenario(tmp_path)
     scn.write_text(scn.read_text().replace(f"realtime_factor: {RTF}", "realtime_factor: 5000"))
-    proc = _run(["-m", module, str(scn)])
+    proc = _run(["-m", module, str(scn), "--out", str(tmp_path / "out")])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "rig.realtime_factor" in proc.stderr and "0.1 .. 1000.0" in proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert f"{scn}: rig.realtime_factor: 5000.0 is out of range (allowed: 0.1 .. 1000.0)" in line
+    assert not (tmp_path / "out").exists()          # stopped at the door: nothing written
 
 
 def test_plant_process_stops_on_sigint_with_its_logs_flushed(tmp_path):
@@ -431,14 +439,22 @@ def test_plant_process_stops_on_sigint_with_its_logs_flushed(tmp_path):
     assert rows["time_s"][-1] < 300 and np.all(np.diff(rows["time_s"]) == pytest.approx(0.1))
 
 
-def test_node_views_accept_exactly_the_scenario_keys():
-    """Each node validates the scenario file itself (it cannot import btms_hil); both accept the
-    same top-level keys as btms_hil.scenario.Scenario, so no key is silently ignored."""
-    import dataclasses
-
-    keys = {f.name for f in dataclasses.fields(Scenario) if f.init} - {"source", "base_dir"}
-    for view in (PlantNodeScenario, EcuNodeScenario):
-        assert {f.name for f in dataclasses.fields(view) if f.init} == keys
+@pytest.mark.parametrize("kind", ["plant", "ecu"])
+def test_node_commands_validate_every_section_before_starting(tmp_path, kind):
+    """`btms plant` and `btms ecu` validate the whole scenario (the other node's section too)
+    before the node starts; the node modules alone parse only their own section."""
+    scn = write_scenario(tmp_path)
+    other = "controller: {type: rule_based, v_max_mps: 24.0}" if kind == "ecu" else "plant: {"
+    bad = (scn.read_text().replace("initial_soc: 0.85", "initial_soc: 7") if kind == "ecu"
+           else scn.read_text().replace("{type: rule_based, v_max_mps: 24.0}", "{type: rule_based, v_max_mps: -1}"))
+    assert other in scn.read_text()
+    scn.write_text(bad)
+    proc = _run(["-m", "btms_hil.cli", kind, str(scn), "--out", str(tmp_path / "out")])
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert ("plant.initial_soc: 7.0 is out of range" if kind == "ecu" else "controller.v_max_mps: -1.0 is out of range") \
+        in line, line
+    assert not (tmp_path / "out").exists()
 
 
 def test_hil_in_process_run_writes_the_report(tmp_path):
@@ -463,10 +479,55 @@ def test_realtime_priority_request_that_cannot_be_met_is_an_error(tmp_path):
     """--rt-priority asks for SCHED_FIFO; an impossible request fails loudly (exit 2), it is
     never silently downgraded to normal scheduling."""
     scn = write_scenario(tmp_path)
-    proc = _run(["-m", "plant_sim.node", str(scn), "--rt-priority", "100"])
-    assert proc.returncode == 2 and "--rt-priority 100 is out of range (allowed: 1..99)" in proc.stderr
+    proc = _run(["-m", "plant_sim.node", str(scn), "--out", str(tmp_path), "--rt-priority", "100"])
+    assert proc.returncode == 2 and "--rt-priority: 100 is out of range (allowed: 1..99)" in proc.stderr
     from dbc.node_runtime import set_realtime_priority
     from btms_schema import ConfigError
 
     with pytest.raises(ConfigError, match="SCHED_FIFO"):
         set_realtime_priority(0)          # 0 is not a FIFO priority (EINVAL), with or without root
+
+
+class _ScriptedSolver(Controller):
+    """Fault injection: an optimiser whose solver fails (FAILED), hits its iteration limit and
+    keeps its previous plan (MAX_ITER, flagged fallback) or converges, by sample; its own command
+    is a function of time only, so MIL and HIL must command exactly the same."""
+
+    name = "nmpc_scripted"
+    mode = "NMPC"
+    sample_s = 1.0
+    FAILED_AT, MAX_ITER_AT = {2, 5, 6}, {3, 8}
+
+    def step(self, meas, preview):
+        k = round(meas.time_s)
+        own = 4.0 + 0.5 * k
+        if k in self.FAILED_AT:
+            return Command(fan_velocity_mps=float("nan"), status=SolverStatus.FAILED, fallback=True)
+        if k in self.MAX_ITER_AT:
+            return Command(fan_velocity_mps=own, status=SolverStatus.MAX_ITER, iterations=100, fallback=True)
+        return Command(fan_velocity_mps=own, status=SolverStatus.OK, iterations=3)
+
+
+def test_mil_and_hil_apply_the_same_commands_under_solver_failures(tmp_path, rig):
+    """One ECU application for both: forced solver failures go to the thermostat (FALLBACK, 24 m/s
+    at 36 degC), an iteration limit keeps the controller's command; MIL's commands and modes are
+    the HIL ECU's, sample by sample."""
+    scn = load_scenario(write_scenario(tmp_path, duration_s=10.0, initial_temp_c=36.5))
+    mil = run_mil(scn, tmp_path / "mil", progress=False, controller=_ScriptedSolver()).record
+    app = EcuApplication(_ScriptedSolver(), build_controller(fallback_spec(scn.controller_spec)))
+    plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path, app=app)
+    th, stop = rig.start(ecu.run)
+    assert ecu.ready.wait(10)
+    plant.run()
+    stop.set()
+    th.join(10)
+    hil = {r["step"]: r for r in ecu.rows if r["meas_valid"]}
+    assert set(range(10)) <= set(hil) and len(mil.rows) >= 10
+    for i, row in enumerate(mil.rows[:10]):
+        h = hil[i]
+        assert (h["mode"], h["fallback"], h["solver_fallback"]) == (row["mode"], row["fallback"], row["solver_fallback"])
+        assert h["fan_velocity_mps"] == pytest.approx(row["fan_velocity_mps"], abs=1e-9), i
+    modes = [r["mode"] for r in mil.rows]
+    assert [k for k, m in enumerate(modes) if m == "FALLBACK"] == sorted(_ScriptedSolver.FAILED_AT)
+    assert all(mil.rows[k]["fan_velocity_mps"] == pytest.approx(24.0) for k in _ScriptedSolver.FAILED_AT)
+    assert all(mil.rows[k]["fan_velocity_mps"] == pytest.approx(4.0 + 0.5 * k) for k in _ScriptedSolver.MAX_ITER_AT)

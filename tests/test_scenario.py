@@ -29,7 +29,7 @@ def test_packaged_scenarios_load():
     ("plant: {cabin_temp_c: 99}\n", "plant.cabin_temp_c", "-30.0 .. 50.0"),
     ("plant: {cabin_tmp_c: 25}\n", "plant.cabin_tmp_c", "did you mean 'cabin_temp_c'"),
     ("plant: {step_s: fast}\n", "plant.step_s", "expected a number"),
-    ("plant: {model: spice}\n", "plant.model", "high_fidelity, autonomie, ev"),
+    ("plant: {model: spice}\n", "plant.model", "high_fidelity | autonomie | ev"),
     ("rig: {realtime_factor: 0}\n", "rig.realtime_factor", "0.1 .. 1000.0"),
     ("rig: {interface: carrier_pigeon}\n", "rig", "not a python-can interface"),
     ("colour: blue\n", "colour", "unknown key"),
