@@ -55,6 +55,10 @@ class Scenario:
         """The same validation for a modified top-level mapping (sweeps, campaigns)."""
         return validate(scenario_from_mapping(data, self.source, self.base_dir))
 
+    def replace(self, **changes) -> "Scenario":
+        """A copy with top-level keys changed (``controller={...}``, ``cycle=...``), validated again."""
+        return self.with_file(dict(self.mapping(), **changes))
+
     def mapping(self) -> dict:
         """The scenario as a YAML-ready mapping (what a campaign or a run folder records)."""
         from dataclasses import asdict

@@ -11,6 +11,8 @@ import math
 import numpy as np
 import pytest
 
+from btms_schema import ConfigError
+
 from ecu_ctrl.control_model import ControlModelParams, step_euler
 from ecu_ctrl.controller import Measurement, Preview, SolverStatus
 from ecu_ctrl.cost import closed_loop_cost, stage_cost
@@ -157,8 +159,8 @@ def test_turnaround_is_the_solver_wall_time():
 def test_rejects_backends_it_does_not_own():
     with pytest.raises(ValueError, match="fast"):
         Nmpc(NmpcConfig(solver="fast"), P)
-    with pytest.raises(ValueError, match="horizon"):
-        Nmpc(NmpcConfig(horizon=0), P)
+    with pytest.raises(ConfigError, match=r"horizon: 0 is out of range \(allowed: 1 \.\. 5000\)"):
+        Nmpc(NmpcConfig(horizon=0), P)          # the field's rule, the same one a scenario file gets
 
 
 # ------------------------------------------------------------------ preview

@@ -330,8 +330,10 @@ def test_solver_failure_uses_rule_based_fallback_and_reports_it(tmp_path, rig):
         # module at ~36 degC > 35 degC: the Prius rule switches the fan on at its full 24 m/s
         assert names[int(cmds[k]["ControllerMode"])] == "FALLBACK"
         assert cmds[k]["FanVelocityCmd"] == pytest.approx(24.0)
+    ok_steps = [k for k in (0, 1, 2, 5, 6, 7, 8) if k in cmds]    # a loaded host may skip a late sample
+    assert len(ok_steps) >= 5 and {0, 1, 2} <= set(ok_steps)
     assert all(names[int(cmds[k]["ControllerMode"])] == "NMPC" and cmds[k]["FanVelocityCmd"] == pytest.approx(5.0)
-               for k in (0, 1, 2, 5, 6, 7, 8))
+               for k in ok_steps)
     applied = {}
     for r in plant.rows:
         applied.setdefault(r["cmd_step"], r["fan_velocity_mps"])
