@@ -3,11 +3,15 @@
  * inputs), written for one state and one input.  Read the Python module's docstring
  * for the mathematics; every function here has a Python twin of the same name.
  *
- * No allocation: the caller passes a workspace of fn_work_size() doubles.
- * Built on first use by ecu_ctrl/_fastnmpc/__init__.py (cc -O3 -shared -fPIC).
+ * No allocation: the caller passes a workspace of fn_work_size() doubles and its length;
+ * fn_run refuses (FN_BAD_WORK) a workspace or a call that does not fit, before writing.
+ * Built on first use by ecu_ctrl/_fastnmpc/__init__.py (cc -O2 -std=c11 -Wall -Wextra
+ * -Wshadow -Wsign-conversion -Werror -shared -fPIC; a sanitizer build adds
+ * -fsanitize=address,undefined).
  */
 #include <math.h>
 #include <float.h>
+#include <stddef.h>
 #include <string.h>
 
 typedef struct {
@@ -24,15 +28,21 @@ typedef struct {
     double *u;             /* nc (modes 0,1,3) or 3 nc (mode 2: u, v, mu) in/out */
     double *uplan;         /* n out: the plan, box-clipped and expanded */
     double *T;             /* n+1 out: its temperature prediction */
-    double *work;          /* fn_work_size() doubles */
+    double *work;          /* work_len doubles, at least fn_work_size(n, nc, kmax) */
     double T0, Tin, w_d, zeta_dt;
     double J, res;         /* out: plan cost; C/GMRES residual max|F|/max(1,max|U|) after the step */
     double J0;             /* out (mode 2): cost of the box-clipped input plan before the step */
     int m, mode, max_iter, kmax;   /* mode 0 converged, 1 one iteration, 2 C/GMRES step, 3 evaluate */
     int iters, status;     /* out */
+    int work_len;          /* in: doubles available at work */
 } fn_call;
 
-enum { FN_OK = 0, FN_MAX_ITER = 2, FN_FAILED = 4 };
+/* FN_OK .. FN_FAILED are SolverStatus values; FN_BAD_WORK (a caller bug: workspace too
+   small, or sizes outside the problem's) is not, so the Python side raises on it */
+enum { FN_OK = 0, FN_MAX_ITER = 2, FN_FAILED = 4, FN_BAD_WORK = -1 };
+
+/* byte count of k doubles (k >= 0 everywhere it is used) */
+static inline size_t nbytes(int k) { return sizeof(double) * (size_t)k; }
 
 #define NSER 18
 static double PHI[NSER + 1], DPHI[NSER], D2PHI[NSER - 1];
@@ -192,6 +202,7 @@ static void riccati(const fn_prob *P, const int *act, const double *A, const dou
 
 static inline double clip(double x, double lb, double ub) { return x < lb ? lb : (x > ub ? ub : x); }
 
+/* doubles of workspace fn_run needs (kmax: the C/GMRES Krylov dimension, 0 for Newton) */
 int fn_work_size(int n, int nc, int kmax)
 {
     int nw = 22 * (n + 1) + 12 * nc + 16;   /* heat + Newton arrays (or the C/GMRES plan check) */
@@ -240,17 +251,16 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
     double J = simulate2(P, T0, Tin, heat, uf, max_iter > 0, c, c1, c2, Tc);
     *iters_out = 0;
     *J_out = J;
-    if (!isfinite(J)) { memcpy(T, Tc, sizeof(double) * (n + 1)); return FN_FAILED; }
+    if (!isfinite(J)) { memcpy(T, Tc, nbytes(n + 1)); return FN_FAILED; }
     int status = FN_MAX_ITER, it = 0;
     double eps_bar = 1e-3 * (ub - lb);
     while (it < max_iter) {
         it++;
         double q2N = 0.0, x = 0.0;
         /* stage data (c, c1, c2 of the current iterate are at hand) and adjoint */
-        double *T = Tc;
         for (int j = n; j >= 1; j--) {
             double q1, q2;
-            qfun(P, T[j], &q1, &q2);
+            qfun(P, Tc[j], &q1, &q2);
             if (j == n) { x = q1; q2N = q2; }
             else x = q1 + (1.0 - P->dt * c[j]) * x;
             lam[j] = x;
@@ -259,7 +269,7 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
         Q[0] = 0.0;
         int finite_ok = 1;
         for (int j = 0; j < n; j++) {
-            double dtin = T[j] - Tin, l1 = lam[j + 1];
+            double dtin = Tc[j] - Tin, l1 = lam[j + 1];
             A[j] = 1.0 - P->dt * c[j];
             B[j] = -P->dt * c1[j] * dtin;
             gf[j] = 2.0 * P->gam * uf[j] + l1 * B[j];
@@ -289,8 +299,8 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
             expand(P, ut, uft, 0.0);
             double Jp = simulate(P, T0, Tin, heat, uft, ct, Tt);
             if (isfinite(Jp) && Jp <= J + 100.0 * DBL_EPSILON * (1.0 + fabs(J))) {
-                memcpy(u, ut, sizeof(double) * nc);
-                memcpy(Tc, Tt, sizeof(double) * (n + 1));
+                memcpy(u, ut, nbytes(nc));
+                memcpy(Tc, Tt, nbytes(n + 1));
                 J = Jp;
             }
             status = FN_OK;
@@ -346,7 +356,7 @@ int fn_newton(const fn_prob *P, double T0, double Tin, const double *heat, doubl
         if (one_iteration) { status = taken <= tol_u ? FN_OK : FN_MAX_ITER; break; }
         if (alpha == 1.0 && taken <= tol_u) { status = FN_OK; break; }
     }
-    memcpy(T, Tc, sizeof(double) * (n + 1));
+    memcpy(T, Tc, nbytes(n + 1));
     *iters_out = it;
     *J_out = J;
     return status;
@@ -420,10 +430,10 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
     beta = sqrt(beta);
     double hfd = 1e-7 * (1.0 + umax);
     int kd = 0;
-    memset(xv, 0, sizeof(double) * n3);
+    memset(xv, 0, nbytes(n3));
     if (beta > 0.0) {
         for (int i = 0; i < n3; i++) V[i] = -zeta_dt * F0[i] / beta;
-        memset(e, 0, sizeof(double) * (kmax + 1));
+        memset(e, 0, nbytes(kmax + 1));
         e[0] = beta;
         for (int k = 0; k < kmax; k++) {
             double *vk = V + k * n3;
@@ -490,7 +500,7 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
     }
     res /= un;                       /* max|F| relative to max(1, max|U|) */
     for (int i = 0; i <= n; i++) if (!isfinite(T[i])) { *k_out = kd; return FN_FAILED; }
-    memcpy(U, Ut, sizeof(double) * n3);
+    memcpy(U, Ut, nbytes(n3));
     *k_out = kd;
     *res_out = res;
     return FN_OK;
@@ -500,7 +510,13 @@ int fn_cgmres(const fn_prob *P, double T0, double Tin, const double *heat, doubl
 int fn_run(fn_call *C)
 {
     const fn_prob *P = C->prob;
-    int n = P->n, nc = P->nc, ok = isfinite(C->T0) && isfinite(C->Tin) && C->m >= 1;
+    int n = P->n, nc = P->nc;
+    /* the caller's sizes first: a call that does not fit is refused before any write */
+    if (n < 1 || nc < 1 || nc > n || C->m > n || C->mode < 0 || C->mode > 3
+        || (C->mode == 2 && C->kmax < 1)
+        || C->work_len < fn_work_size(n, nc, C->mode == 2 ? C->kmax : 0))
+        return C->status = FN_BAD_WORK;
+    int ok = isfinite(C->T0) && isfinite(C->Tin) && C->m >= 1;
     double *heat = C->work, *w = C->work + (n + 1);
     C->iters = 0;
     C->J = NAN;
