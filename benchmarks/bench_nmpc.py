@@ -11,24 +11,32 @@ converged solver must produce the same trajectory):
              single / multiple shooting
     do-mpc   a discrete do-mpc model with the same cost and bounds (IPOPT, full discretisation)
 
-Scenarios: UDDS and 4xUS06 cell currents (plant_sim's Prius PHV powertrain when it imports,
-else a road-load model on the EPA speed traces), V_max 24 and 50 m/s, lambda 10, gamma 0.001,
+Scenarios: UDDS and 4xUS06 cell currents (plant_sim's Prius PHV powertrain), V_max 24 and
+50 m/s, lambda 10, gamma 0.001,
 start at 30 degC; with these currents the fan is saturated nearly all the time, so
 udds_v24_g1 (gamma 1, a thesis Table 5.1 row) adds the case where it modulates.  Per cell (scenario, N_p) every solver runs the same window of samples;
 the table gives the per-step turnaround (each controller's own Command.turnaround_s: the
 solver call for CasADi, the whole step for ours; make_step wall time for do-mpc) over the
 active samples, the window's closed-loop cost, and ratios to our converged solver.
 
-    .venv/bin/python benchmarks/bench_nmpc.py --quick    # CI: N_p 10, 20, short windows (< 2 min)
-    .venv/bin/python benchmarks/bench_nmpc.py            # full table: N_p 10 ... 400
+    .venv/bin/python benchmarks/bench_nmpc.py --quick    # CI: N_p 10, 20, short windows (~30 s)
+    .venv/bin/python benchmarks/bench_nmpc.py --json benchmarks/results.json   # full run, kept as JSON
+    .venv/bin/python benchmarks/render.py                # README tables from the committed JSON
+
+``--json`` writes every number the tables print (no trajectories), with the host, the
+load average at start and end and the command line; benchmarks/render.py turns that file
+into the tables of benchmarks/README.md and the headline paragraph of README.md.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import time
 import warnings
@@ -52,30 +60,18 @@ TEMP0 = 30.0
 
 
 # ------------------------------------------------------------------ scenario currents
-def _road_load_current(speed):
-    """Fallback: Prius-PHV-like cell current in electric mode (as tests/test_fast_nmpc.py)."""
-    a = np.gradient(speed)
-    p = (1530.0 * a + 0.009 * 1530.0 * 9.81 * (speed > 0) + 0.5 * 1.2 * 0.54 * speed ** 2) * speed
-    p = np.where(p > 0, p / 0.85, p * 0.6)
-    return np.clip(p, -25e3, 38e3) / 207.0
+CURRENT_SOURCE = "plant_sim.vehicle.Powertrain (Prius PHV, CD then CS, SOC0 0.9, 25 degC)"
 
 
 def load_currents():
-    """{'udds': I, 'us06x4': I} (A, 1 Hz) and a description of where they come from."""
-    try:
-        from plant_sim.drive_cycles import DriveCycle
-        from plant_sim.vehicle import Powertrain
-        pt = Powertrain()
-        out = {name: np.abs(pt.current_profile(DriveCycle.load(name), 0.9, 25.0).current_a)
-               for name in ("udds", "4xus06")}
-        return {"udds": out["udds"], "us06x4": out["4xus06"]}, \
-            "plant_sim.vehicle.Powertrain (Prius PHV, CD then CS, SOC0 0.9, 25 degC)"
-    except Exception as exc:  # noqa: BLE001 - any plant_sim problem: use the self-contained model
-        cyc = ROOT / "plant_sim" / "data" / "cycles"
-        sp = {n: np.loadtxt(cyc / f"{n}.csv", delimiter=",", skiprows=1)[:, 1] for n in ("udds", "us06")}
-        return {"udds": np.abs(_road_load_current(sp["udds"])),
-                "us06x4": np.abs(_road_load_current(np.tile(sp["us06"], 4)))}, \
-            f"road-load model on EPA speed traces (plant_sim unavailable: {exc})"
+    """{'udds': I, 'us06x4': I}: cell current magnitude (A, 1 Hz) of the Prius PHV powertrain
+    (the benchmark sits above both packages, like btms_hil, so it may use plant_sim)."""
+    from plant_sim.drive_cycles import DriveCycle
+    from plant_sim.vehicle import Powertrain
+    pt = Powertrain()
+    out = {name: np.abs(pt.current_profile(DriveCycle.load(name), 0.9, 25.0).current_a)
+           for name in ("udds", "4xus06")}
+    return {"udds": out["udds"], "us06x4": out["4xus06"]}
 
 
 def parse_scenario(name: str):
@@ -104,10 +100,7 @@ class DoMpcController:
             warnings.simplefilter("ignore")
             import do_mpc
         import casadi as ca
-        try:   # do-mpc calls numpy on casadi values; keep CasADi's legacy behaviour, quietly
-            ca.GlobalOptions.setNumpyMode(-1)
-        except AttributeError:
-            pass
+        ca.GlobalOptions.setNumpyMode(-1)   # do-mpc calls numpy on casadi values: CasADi's legacy mode
         self.cfg = cfg
         n = cfg.horizon
         model = do_mpc.model.Model("discrete", "SX")
@@ -248,25 +241,129 @@ def stats(turn):
     return float(np.median(turn)), float(np.percentile(turn, 99)), float(np.max(turn))
 
 
-def fmt_ms(x):
-    if not math.isfinite(x):
-        return "-"
-    return f"{x * 1e3:.4f}" if x < 1e-2 else (f"{x * 1e3:.2f}" if x < 1.0 else f"{x * 1e3:.0f}")
+def host_info() -> dict:
+    """What the numbers were measured on (the machine is shared: the load goes with them)."""
+    import casadi
+    from importlib.metadata import version
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                                    capture_output=True, text=True, timeout=10, check=True).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None
+    return dict(machine=platform.machine(), processor=platform.processor(), cpus=os.cpu_count(),
+                platform=platform.platform(), python=platform.python_version(), numpy=np.__version__,
+                casadi=casadi.__version__, do_mpc=version("do-mpc"), commit=commit, dirty=dirty)
+
+
+def _finite(x):
+    """JSON has no NaN/inf: None stands for 'not measured' (e.g. no active sample)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _load():
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def modulating_fraction(vs, status, cfg) -> float:
+    """Share of the active samples whose fan command is strictly inside the box."""
+    act = np.array([s != SolverStatus.INACTIVE for s in status])
+    v = np.asarray(vs)[act]
+    if v.size == 0:
+        return math.nan
+    inside = (v > cfg.v_min_mps + 1e-6) & (v < cfg.v_max_mps - 1e-6)
+    return float(np.mean(inside))
+
+
+# C/GMRES trigger sweep (whole trips): the cases of benchmarks/README.md's accuracy table
+SWEEP_CASES = [("udds_v24_g1", 10), ("udds_v24_g1", 20), ("udds_v24_g1", 50), ("udds_v24_g1", 400),
+               ("us06x4_v50", 50), ("udds_v24", 400), ("us06x4_v24", 20)]
+SWEEP_RELS = [1e-6, 1e-5, 1e-4, 1e-3]
+
+
+def reinit_sweep(currents) -> list[dict]:
+    out = []
+    for sc, n in SWEEP_CASES:
+        cyc, vmax, gam = parse_scenario(sc)
+        cur = currents[cyc]
+        cfg = NmpcConfig(horizon=n, lam=10.0, gam=gam, v_max_mps=vmax)
+        t, v, _, _, _ = closed_loop(make("fast", cfg), cur, cur.size)
+        j_fast = closed_loop_cost(t, v, cfg)
+        for rel in SWEEP_RELS:
+            ctrl = FastNmpc(dataclasses.replace(cfg, solver="cgmres"), PARAMS, backend="c", cg_reinit_rel=rel)
+            t, v, _, _, _ = closed_loop(ctrl, cur, cur.size)
+            out.append(dict(scenario=sc, n=n, cg_reinit_rel=rel, dJ=closed_loop_cost(t, v, cfg) / j_fast - 1.0,
+                            reinit=ctrl.cg_reinit_count))
+            print(f"sweep {sc:<11} N {n:>3} cg_reinit_rel {rel:.0e}: dJ {out[-1]['dJ']:+.1e}, "
+                  f"{ctrl.cg_reinit_count} re-initialisations", flush=True)
+    return out
+
+
+def repeat_noise(repeats: int) -> dict:
+    """The same N_p = 20 solve repeated: its spread is the machine's, not the solver's."""
+    cfg = NmpcConfig(horizon=20, lam=10.0, gam=0.001, v_max_mps=24.0)
+    ctrl = make("fast", cfg)
+    cur = np.full(20, 40.0)
+    wall, cpu = np.empty(repeats), np.empty(repeats)
+    for k in range(repeats):
+        c0, w0 = time.thread_time(), time.perf_counter()
+        ctrl.solve(30.0, T_IN, cur)
+        wall[k], cpu[k] = time.perf_counter() - w0, time.thread_time() - c0
+    return dict(n=20, repeats=repeats, wall_med_s=float(np.median(wall)), wall_p99_s=float(np.percentile(wall, 99)),
+                wall_p999_s=float(np.percentile(wall, 99.9)), cpu_med_s=float(np.median(cpu)),
+                cpu_p99_s=float(np.percentile(cpu, 99)))
+
+
+def kernel_profile(currents, repeats: int = 200) -> list[dict]:
+    """Thread CPU time of single calls at N_p = 400 on a modulating UDDS gamma 1 sample
+    (interior solution: the inputs differ, no c(V) reuse).  Median over ``repeats``."""
+    cfg = NmpcConfig(horizon=400, lam=10.0, gam=1.0, v_max_mps=24.0)
+    cur = currents["udds"]
+    fast, rti = make("fast", cfg), make("rti", cfg)
+    k0 = 300
+    prev = fast.solve(32.0, T_IN, cur[k0 - 1:k0 - 1 + 400])
+    shifted = np.append(prev.u_plan[1:], prev.u_plan[-1])
+    window = cur[k0:k0 + 400]
+    sol = fast.solve(32.0, T_IN, window)
+    rows = []
+    for label, call in (("evaluate a plan (simulate + cost)", lambda: fast.evaluate(32.0, T_IN, window, sol.u_plan)),
+                        ("converged solve from the shifted plan", lambda: fast.solve(32.0, T_IN, window, shifted)),
+                        ("one RTI iteration from the shifted plan", lambda: rti.solve(32.0, T_IN, window, shifted)),
+                        ("converged solve from the mid-range guess", lambda: fast.solve(32.0, T_IN, window))):
+        cpu = np.empty(repeats)
+        for k in range(repeats):
+            c0 = time.thread_time()
+            res = call()
+            cpu[k] = time.thread_time() - c0
+        interior = int(np.sum((sol.u_plan > cfg.v_min_mps + 1e-6) & (sol.u_plan < cfg.v_max_mps - 1e-6)))
+        rows.append(dict(call=label, n=400, iterations=int(res.iterations), cpu_med_s=float(np.median(cpu)),
+                         interior_inputs=interior))
+    return rows
 
 
 # ------------------------------------------------------------------ main
 def main(argv=None) -> int:
+    from render import check_targets, fmt_ms   # benchmarks/render.py: the same formatting as the README
+
     warnings.filterwarnings("ignore", module="do_mpc")
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="CI: N_p 10 and 20, short windows, two scenarios")
     ap.add_argument("--horizons", type=str, default=None, help="comma list of N_p (default 10,20,50,200,400)")
-    ap.add_argument("--solvers", type=str, default=None, help="comma list (default: all available)")
+    ap.add_argument("--solvers", type=str, default=None, help="comma list (default: all)")
     ap.add_argument("--scenarios", type=str, default=None,
                     help="comma list of <udds|us06x4>_v<V_max>[_g<gamma>], e.g. udds_v24,us06x4_v50,udds_v24_g1")
     ap.add_argument("--steps", type=int, default=None, help="window length for every N_p (overrides defaults)")
     ap.add_argument("--budget", type=float, default=None,
                     help="wall-time budget (s) per solver and cell; a solver over it stops early and is compared "
                          "with fast on the same samples (default 30 quick, 180 full)")
+    ap.add_argument("--json", type=Path, default=None, help="write every result (and host, load) to this file")
     args = ap.parse_args(argv)
 
     horizons = [10, 20] if args.quick else [10, 20, 50, 200, 400]
@@ -277,13 +374,6 @@ def main(argv=None) -> int:
     if args.scenarios:
         scen_names = args.scenarios.split(",")
     solvers = list(OURS) + list(CASADI) + ["do-mpc"]
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import do_mpc  # noqa: F401
-    except ImportError:
-        solvers.remove("do-mpc")
-        print("do-mpc not installed (pip install do-mpc): its rows are skipped")
     if args.solvers:
         solvers = args.solvers.split(",")
     if "fast" not in solvers:
@@ -297,12 +387,15 @@ def main(argv=None) -> int:
         return {10: 300, 20: 300, 50: 300, 200: 120, 400: 60}.get(n, 60)
 
     budget = args.budget if args.budget is not None else (30.0 if args.quick else 180.0)
-    currents, source = load_currents()
-    print(f"# NMPC benchmark  ({platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-          f"python {platform.python_version()}, numpy {np.__version__}); load average at start "
-          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    print(f"# currents: {source}; UDDS rms {np.sqrt(np.mean(currents['udds'] ** 2)):.1f} A, "
-          f"4xUS06 rms {np.sqrt(np.mean(currents['us06x4'] ** 2)):.1f} A")
+    currents = load_currents()
+    host = host_info()
+    load_start = _load()
+    started = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    rms = {k: float(np.sqrt(np.mean(v ** 2))) for k, v in currents.items()}
+    print(f"# NMPC benchmark  ({host['processor'] or host['machine']}, {host['cpus']} cpus, "
+          f"python {host['python']}, numpy {host['numpy']}); load average at start "
+          f"{', '.join(f'{x:.1f}' for x in load_start)}")
+    print(f"# currents: {CURRENT_SOURCE}; UDDS rms {rms['udds']:.1f} A, 4xUS06 rms {rms['us06x4']:.1f} A")
     print(f"# lambda 10, gamma 0.001, T_ref 25, X = [25, 40] soft (rho 1e4), T_act 25, eps 0.1 m/s, "
           f"start {TEMP0} degC, T_in {T_IN} degC, plant = control model")
     print("# turnaround in ms over the active samples of the window; dJ = J/J_fast - 1; "
@@ -334,32 +427,30 @@ def main(argv=None) -> int:
                 J = closed_loop_cost(temps, vs, cfg)
                 med, p99, mx = stats(turn)
                 cpu99 = stats(cpu)[1]
-                maxit = sum(s == SolverStatus.MAX_ITER for s in status)
-                fail = sum(s in (SolverStatus.FAILED, SolverStatus.INFEASIBLE) for s in status)
-                row = dict(scenario=sc, n=n, steps=steps, solver=name, setup=setup, med=med, p99=p99, max=mx,
-                           cpu99=cpu99, J=J, temps=temps, vs=vs, maxit=maxit, fail=fail)
                 if name == "fast":
-                    base = row
+                    base = dict(J=J, temps=temps, vs=vs, med=med, p99=p99, cpu99=cpu99)
                 # compared on the same samples (a solver over budget stopped early)
                 j_base = base["J"] if done == steps else closed_loop_cost(base["temps"][:done], base["vs"][:done], cfg)
-                row["dJ"] = J / j_base - 1.0
-                row["dT"] = float(np.max(np.abs(temps - base["temps"][:done])))
-                row["xp99"], row["xmed"] = p99 / base["p99"], med / base["med"]
-                row["xcpu"] = cpu99 / base["cpu99"]
-                row["warn"] = cap.warnings
-                reinit = getattr(ctrl, "cg_reinit_count", None) if name.startswith("cgmres") else None
+                row = dict(scenario=sc, n=n, steps=steps, done=done, solver=name, setup_s=setup, med_s=med,
+                           p99_s=p99, max_s=mx, cpu_p99_s=cpu99, J=J, dJ=J / j_base - 1.0,
+                           dT=float(np.max(np.abs(temps - base["temps"][:done]))),
+                           x_p99=p99 / base["p99"], x_med=med / base["med"], x_cpu=cpu99 / base["cpu99"],
+                           maxit=sum(s == SolverStatus.MAX_ITER for s in status),
+                           fail=sum(s in (SolverStatus.FAILED, SolverStatus.INFEASIBLE) for s in status),
+                           warn=cap.warnings, reinit=ctrl.cg_reinit_count if name.startswith("cgmres") else None)
                 results.append(row)
                 shown = f"{done}*" if done < steps else f"{steps}"
+                reinit = row["reinit"]
                 print(f"{sc:<11} {n:>4} {shown:>5} {name:<9} {setup:>7.2f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
-                      f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {row['dJ']:>9.1e} {row['xp99']:>7.1f} "
-                      f"{row['xmed']:>7.1f} {row['xcpu']:>7.1f} {maxit:>5} {fail:>4} {cap.warnings:>4} "
-                      f"{'-' if reinit is None else reinit:>6}", flush=True)
+                      f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {row['dJ']:>9.1e} {row['x_p99']:>7.1f} "
+                      f"{row['x_med']:>7.1f} {row['x_cpu']:>7.1f} {row['maxit']:>5} {row['fail']:>4} "
+                      f"{cap.warnings:>4} {'-' if reinit is None else reinit:>6}", flush=True)
 
     # whole-trip runs of our solvers: every sample of the cycle, the wall time of the loop
     print()
     print("# whole closed-loop runs (every sample of the cycle; wall = the whole loop incl. the plant step)")
     hdr2 = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'wall_s':>7} {'med_ms':>8} {'p99_ms':>8} "
-            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'reinit':>6}")
+            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'reinit':>6} {'modul':>5}")
     print(hdr2)
     print("-" * len(hdr2))
     whole = []
@@ -370,84 +461,68 @@ def main(argv=None) -> int:
         cyc, vmax, gam = parse_scenario(sc)
         cur = currents[cyc]
         cfg = NmpcConfig(horizon=n, lam=10.0, gam=gam, v_max_mps=vmax)
+        j_fast = None
         for name in ("fast", "rti", "cgmres"):
             ctrl = make(name, cfg)
             t0 = time.perf_counter()
-            temps, vs, turn, cpu, _ = closed_loop(ctrl, cur, cur.size)
+            temps, vs, turn, cpu, status = closed_loop(ctrl, cur, cur.size)
             wall = time.perf_counter() - t0
             med, p99, mx = stats(turn)
-            cpu99 = stats(cpu)[1]
             J = closed_loop_cost(temps, vs, cfg)
-            if name == "fast":
-                j_fast = J
-            whole.append(dict(scenario=sc, n=n, solver=name, wall=wall, p99=p99, cpu99=cpu99, steps=cur.size, J=J))
-            reinit = ctrl.cg_reinit_count if name == "cgmres" else "-"
+            j_fast = J if j_fast is None else j_fast
+            whole.append(dict(scenario=sc, n=n, solver=name, steps=cur.size, wall_s=wall, med_s=med, p99_s=p99,
+                              max_s=mx, cpu_p99_s=stats(cpu)[1], J=J, dJ=J / j_fast - 1.0,
+                              reinit=ctrl.cg_reinit_count if name == "cgmres" else None,
+                              modulating=modulating_fraction(vs, status, cfg)))
+            x = whole[-1]
             print(f"{sc:<11} {n:>4} {cur.size:>5} {name:<9} {wall:>7.3f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
-                  f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {J / j_fast - 1:>9.1e} {reinit:>6}", flush=True)
+                  f"{fmt_ms(mx):>8} {fmt_ms(x['cpu_p99_s']):>8} {J:>12.6g} {x['dJ']:>9.1e} "
+                  f"{'-' if x['reinit'] is None else x['reinit']:>6} {x['modulating']:>5.2f}", flush=True)
 
-    dp_lines = []
-    try:
-        from ecu_ctrl.dp import dynamic_programming        # the other helper's DP, when present
-    except ImportError:
-        dp_lines.append("DP: ecu_ctrl.dp not present")
-    else:
-        for sc in ("us06x4_v24", "us06x4_v50", "udds_v24", "udds_v24_g1"):
-            cyc, vmax, gam = parse_scenario(sc)
-            cfg = NmpcConfig(lam=10.0, gam=gam, v_max_mps=vmax)
-            t0 = time.perf_counter()
-            res = dynamic_programming(currents[cyc], T_IN, TEMP0, cfg, PARAMS)
-            wall = time.perf_counter() - t0
-            ref = [x for x in whole if x["scenario"] == sc and x["n"] == 400 and x["solver"] == "fast"]
-            rel = f", fast N_p=400 closed loop J/J_DP - 1 = {ref[0]['J'] / res.cost - 1:+.2e}" if ref else ""
-            dp_lines.append(f"DP over {sc} ({currents[cyc].size} samples, {res.velocity_set_mps.size} fan levels, "
-                            f"default grid): {wall:.2f} s (target <= 5 s for 4xUS06), J_DP {res.cost:.6g}{rel}")
+    from ecu_ctrl.dp import dynamic_programming
+    dp = []
+    for sc in ("us06x4_v24", "us06x4_v50", "udds_v24", "udds_v24_g1"):
+        cyc, vmax, gam = parse_scenario(sc)
+        cfg = NmpcConfig(lam=10.0, gam=gam, v_max_mps=vmax)
+        t0 = time.perf_counter()
+        res = dynamic_programming(currents[cyc], T_IN, TEMP0, cfg, PARAMS)
+        wall = time.perf_counter() - t0
+        ref = [x for x in whole if x["scenario"] == sc and x["n"] == 400 and x["solver"] == "fast"]
+        dp.append(dict(scenario=sc, steps=int(currents[cyc].size), levels=int(res.velocity_set_mps.size),
+                       wall_s=wall, J_dp=float(res.cost), fast400_rel=ref[0]["J"] / res.cost - 1.0 if ref else None))
+        print(f"DP over {sc} ({currents[cyc].size} samples, {res.velocity_set_mps.size} fan levels): {wall:.2f} s, "
+              f"J_DP {res.cost:.6g}" + (f", fast N_p=400 J/J_DP - 1 = {dp[-1]['fast400_rel']:+.2e}" if ref else ""),
+              flush=True)
 
+    noise = repeat_noise(2000)
+    print(f"# the same N_p=20 solve {noise['repeats']} times: wall median {fmt_ms(noise['wall_med_s'])} ms, "
+          f"p99 {fmt_ms(noise['wall_p99_s'])} ms, p99.9 {fmt_ms(noise['wall_p999_s'])} ms; "
+          f"cpu p99 {fmt_ms(noise['cpu_p99_s'])} ms")
+    profile = kernel_profile(currents)
+    for r in profile:
+        print(f"# profile N_p=400: {r['call']}: {r['iterations']} iterations, cpu median {fmt_ms(r['cpu_med_s'])} ms")
+    sweep = [] if args.quick else reinit_sweep(currents)
+
+    data = dict(schema=1, command=" ".join(["benchmarks/bench_nmpc.py", *(argv if argv is not None else sys.argv[1:])]),
+                quick=args.quick, started=started, host=host, load_start=load_start,
+                currents=dict(source=CURRENT_SOURCE, udds_rms_a=rms["udds"], us06x4_rms_a=rms["us06x4"],
+                              udds_steps=int(currents["udds"].size), us06x4_steps=int(currents["us06x4"].size)),
+                settings=dict(lam=10.0, temp0_c=TEMP0, t_in_c=T_IN, budget_s=budget, horizons=horizons,
+                              scenarios=scen_names, solvers=solvers, windows={str(n): window(n) for n in horizons}),
+                windows=results, whole=whole, dp=dp, noise=noise, profile=profile, reinit_sweep=sweep)
     print()
     print("# targets")
-    for line in check_targets(results, whole, horizons):
+    for line in check_targets(data):
         print(line)
-    for line in dp_lines:
-        print(line)
-    print(f"# total benchmark wall time {time.perf_counter() - t_all:.0f} s; load average at the end "
-          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} (other processes on the machine inflate wall-clock "
+    data["total_wall_s"] = time.perf_counter() - t_all
+    data["load_end"] = _load()
+    print(f"# total benchmark wall time {data['total_wall_s']:.0f} s; load average at the end "
+          f"{', '.join(f'{x:.1f}' for x in data['load_end'])} (other processes on the machine inflate wall-clock "
           f"percentiles; cpu_p99 is the step's thread CPU time)")
+    if args.json:
+        args.json.write_text(json.dumps(_finite(data), indent=1, sort_keys=True, allow_nan=False) + "\n")
+        print(f"# results written to {args.json}")
     return 0
-
-
-def check_targets(results, whole, horizons):
-    """The issue's targets.  Wall-clock p99 on a shared machine includes preemption by other
-    processes (a 4 ms scheduler slice hits ~1 % of samples when the 2 cores are
-    oversubscribed), so the thread CPU time p99 is given next to it."""
-    out = []
-
-    def rows(solver, n):
-        return [r for r in results if r["solver"] == solver and r["n"] == n]
-
-    for n in sorted({400, horizons[-1]}):
-        for solver, target in (("fast", "1 ms"), ("rti", "0.2 ms")):
-            for label, sel in (("whole runs", [x for x in whole if x["solver"] == solver and x["n"] == n]),
-                               ("windows", rows(solver, n))):
-                if sel:
-                    out.append(f"{solver:<5} p99 at N_p={n} ({label}, worst scenario): wall "
-                               f"{fmt_ms(max(r['p99'] for r in sel))} ms, cpu {fmt_ms(max(r['cpu99'] for r in sel))} ms "
-                               f"(target <= {target} at N_p=400)")
-    for other, need in (("do-mpc", 20.0), ("ipopt-ss", 10.0), ("ipopt-ms", 10.0), ("sqp-ss", None),
-                        ("sqp-ms", None)):
-        for n in [n for n in horizons if n >= 200]:
-            rs = rows(other, n)
-            if not rs:
-                continue
-            wp, wm, wc = (min(r[k] for r in rs) for k in ("xp99", "xmed", "xcpu"))
-            eq = max(abs(r["dJ"]) for r in rs)
-            verdict = "" if need is None else (
-                f" (target >= {need:.0f}x at equal cost: {'met' if min(wp, wc) >= need and eq <= 1e-3 else 'NOT met'})")
-            out.append(f"{other:<8} / fast at N_p={n}: slower by >= {wp:.0f}x (p99 wall), {wm:.0f}x (median), "
-                       f"{wc:.0f}x (p99 cpu); |dJ| <= {eq:.1e}{verdict}")
-    for x in whole:
-        if x["scenario"].startswith("us06x4") and x["n"] == 400:
-            out.append(f"whole 4xUS06 run ({x['steps']} steps) N_p=400 {x['solver']:<6} {x['scenario']}: "
-                       f"{x['wall']:.2f} s (target <= 2 s)")
-    return out
 
 
 if __name__ == "__main__":
