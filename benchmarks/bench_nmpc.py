@@ -350,7 +350,8 @@ def kernel_profile(currents, repeats: int = 200) -> list[dict]:
 
 # ------------------------------------------------------------------ main
 def main(argv=None) -> int:
-    from render import check_targets, fmt_ms   # benchmarks/render.py: the same formatting as the README
+    # benchmarks/render.py: the same formatting as the README tables
+    from render import WHOLE_HEADER, WINDOW_HEADER, check_targets, fmt_ms, whole_line, window_line
 
     warnings.filterwarnings("ignore", module="do_mpc")
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -402,11 +403,8 @@ def main(argv=None) -> int:
           "x = ratio of p99 (median) to fast's")
     print(f"# steps marked * : the solver exceeded the {budget:g} s budget of the cell and stopped early "
           f"(J and dJ then cover those samples only)")
-    hdr = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'setup_s':>7} {'med_ms':>8} {'p99_ms':>8} "
-           f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'x p99':>7} {'x med':>7} {'x cpu':>7} "
-           f"{'maxit':>5} {'fail':>4} {'warn':>4} {'reinit':>6}")
-    print(hdr)
-    print("-" * len(hdr))
+    print(WINDOW_HEADER)
+    print("-" * len(WINDOW_HEADER))
     results = []
     t_all = time.perf_counter()
     for sc in scen_names:
@@ -439,20 +437,13 @@ def main(argv=None) -> int:
                            fail=sum(s in (SolverStatus.FAILED, SolverStatus.INFEASIBLE) for s in status),
                            warn=cap.warnings, reinit=ctrl.cg_reinit_count if name.startswith("cgmres") else None)
                 results.append(row)
-                shown = f"{done}*" if done < steps else f"{steps}"
-                reinit = row["reinit"]
-                print(f"{sc:<11} {n:>4} {shown:>5} {name:<9} {setup:>7.2f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
-                      f"{fmt_ms(mx):>8} {fmt_ms(cpu99):>8} {J:>12.6g} {row['dJ']:>9.1e} {row['x_p99']:>7.1f} "
-                      f"{row['x_med']:>7.1f} {row['x_cpu']:>7.1f} {row['maxit']:>5} {row['fail']:>4} "
-                      f"{cap.warnings:>4} {'-' if reinit is None else reinit:>6}", flush=True)
+                print(window_line(row), flush=True)
 
     # whole-trip runs of our solvers: every sample of the cycle, the wall time of the loop
     print()
     print("# whole closed-loop runs (every sample of the cycle; wall = the whole loop incl. the plant step)")
-    hdr2 = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'wall_s':>7} {'med_ms':>8} {'p99_ms':>8} "
-            f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'reinit':>6} {'modul':>5}")
-    print(hdr2)
-    print("-" * len(hdr2))
+    print(WHOLE_HEADER)
+    print("-" * len(WHOLE_HEADER))
     whole = []
     runs = [("us06x4_v24", 400), ("us06x4_v50", 400), ("udds_v24", 400), ("udds_v24_g1", 400)]
     if not args.quick:
@@ -474,10 +465,7 @@ def main(argv=None) -> int:
                               max_s=mx, cpu_p99_s=stats(cpu)[1], J=J, dJ=J / j_fast - 1.0,
                               reinit=ctrl.cg_reinit_count if name == "cgmres" else None,
                               modulating=modulating_fraction(vs, status, cfg)))
-            x = whole[-1]
-            print(f"{sc:<11} {n:>4} {cur.size:>5} {name:<9} {wall:>7.3f} {fmt_ms(med):>8} {fmt_ms(p99):>8} "
-                  f"{fmt_ms(mx):>8} {fmt_ms(x['cpu_p99_s']):>8} {J:>12.6g} {x['dJ']:>9.1e} "
-                  f"{'-' if x['reinit'] is None else x['reinit']:>6} {x['modulating']:>5.2f}", flush=True)
+            print(whole_line(whole[-1]), flush=True)
 
     from ecu_ctrl.dp import dynamic_programming
     dp = []

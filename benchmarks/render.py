@@ -17,6 +17,7 @@ import json
 import math
 import re
 import sys
+import textwrap
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -49,6 +50,15 @@ def e1(x):
 
 def _load(xs):
     return ", ".join(f"{x:.1f}" for x in xs)
+
+
+def wrap(text: str) -> str:
+    """Prose at the READMEs' line width (tables are left alone)."""
+    return textwrap.fill(text, width=96, break_long_words=False, break_on_hyphens=False)
+
+
+def _duration(s: float) -> str:
+    return f"{s / 60:.0f} min" if s >= 120 else f"{s:.0f} s"
 
 
 def _rows(data, solver=None, n=None, scenario=None, key="windows"):
@@ -93,3 +103,251 @@ def check_targets(data) -> list[str]:
         out.append(f"DP over {d['scenario']} ({d['steps']} samples, {d['levels']} fan levels, default grid): "
                    f"{d['wall_s']:.2f} s (target <= 5 s for 4xUS06), J_DP {d['J_dp']:.6g}{rel}")
     return out
+
+
+# ------------------------------------------------------------------ the benchmark's own table lines
+WINDOW_HEADER = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'setup_s':>7} {'med_ms':>8} {'p99_ms':>8} "
+                 f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'x p99':>7} {'x med':>7} {'x cpu':>7} "
+                 f"{'maxit':>5} {'fail':>4} {'warn':>4} {'reinit':>6}")
+WHOLE_HEADER = (f"{'scenario':<11} {'N':>4} {'steps':>5} {'solver':<9} {'wall_s':>7} {'med_ms':>8} {'p99_ms':>8} "
+                f"{'max_ms':>8} {'cpu_p99':>8} {'J':>12} {'dJ':>9} {'reinit':>6} {'modul':>5}")
+
+
+def _f(x, spec):
+    return "-" if x is None else format(x, spec)
+
+
+def window_line(r) -> str:
+    shown = f"{r['done']}*" if r["done"] < r["steps"] else f"{r['steps']}"
+    return (f"{r['scenario']:<11} {r['n']:>4} {shown:>5} {r['solver']:<9} {r['setup_s']:>7.2f} {fmt_ms(r['med_s']):>8} "
+            f"{fmt_ms(r['p99_s']):>8} {fmt_ms(r['max_s']):>8} {fmt_ms(r['cpu_p99_s']):>8} {r['J']:>12.6g} "
+            f"{r['dJ']:>9.1e} {_f(r['x_p99'], '>7.1f')} {_f(r['x_med'], '>7.1f')} {_f(r['x_cpu'], '>7.1f')} "
+            f"{r['maxit']:>5} {r['fail']:>4} {r['warn']:>4} {'-' if r['reinit'] is None else r['reinit']:>6}")
+
+
+def whole_line(x) -> str:
+    return (f"{x['scenario']:<11} {x['n']:>4} {x['steps']:>5} {x['solver']:<9} {x['wall_s']:>7.3f} "
+            f"{fmt_ms(x['med_s']):>8} {fmt_ms(x['p99_s']):>8} {fmt_ms(x['max_s']):>8} {fmt_ms(x['cpu_p99_s']):>8} "
+            f"{x['J']:>12.6g} {x['dJ']:>9.1e} {'-' if x['reinit'] is None else x['reinit']:>6} "
+            f"{_f(x['modulating'], '>5.2f')}")
+
+
+# ------------------------------------------------------------------ generated README parts
+SCEN_LABEL = {"udds_v24": "UDDS, V_max 24", "udds_v50": "UDDS, V_max 50", "us06x4_v24": "4×US06, V_max 24",
+              "us06x4_v50": "4×US06, V_max 50", "udds_v24_g1": "UDDS γ 1"}
+
+
+def _run_line(d) -> str:
+    h = d["host"]
+    commit = f"commit {h['commit']}" + (" with local changes" if h["dirty"] else "") if h["commit"] else "no git"
+    return wrap(f"Run of {d['started']} (`{d['command']}`, {commit}) on {h['machine']}, {h['cpus']} CPUs, python "
+            f"{h['python']}, numpy {h['numpy']}, CasADi {h['casadi']}, do-mpc {h['do_mpc']}. The machine is shared "
+            f"with other sessions: load average {_load(d['load_start'])} at the start and {_load(d['load_end'])} at "
+            f"the end of its {_duration(d['total_wall_s'])}, so wall-clock percentiles include other processes; "
+            f"`cpu p99` is the step's own thread CPU time. Timings are reported, never asserted.")
+
+
+def _one(rows, **kw):
+    sel = [r for r in rows if all(r[k] == v for k, v in kw.items())]
+    return sel[0] if sel else None
+
+
+def block_scenarios(d) -> str:
+    c = d["currents"]
+    mod = [x for x in d["whole"] if x["n"] == 400 and x["solver"] == "fast"]
+    parts = ", ".join(f"{SCEN_LABEL[x['scenario']]} {100 * x['modulating']:.0f} %" for x in mod
+                      if x["modulating"] is not None)
+    return wrap(f"In the committed run the cell currents are UDDS {c['udds_rms_a']:.1f} A rms ({c['udds_steps']} "
+            f"samples) and 4×US06 {c['us06x4_rms_a']:.1f} A rms ({c['us06x4_steps']} samples); the converged "
+            f"fan at N_p 400 is strictly inside the box on this share of the active samples of the whole "
+            f"trips: {parts}.")
+
+
+def block_noise(d) -> str:
+    z = d["noise"]
+    return wrap(f"In the committed run, the same N_p = {z['n']} solve repeated {z['repeats']} times took "
+            f"{fmt_ms(z['wall_med_s'])} ms median, {fmt_ms(z['wall_p99_s'])} ms p99 and {fmt_ms(z['wall_p999_s'])} ms "
+            f"p99.9 of wall time ({fmt_ms(z['cpu_p99_s'])} ms p99 of CPU time) at a load average of "
+            f"{_load(d['load_start'])} (start of the run).")
+
+
+def _table(head, rows) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def block_results(d) -> str:
+    out = [_run_line(d), ""]
+    horizons = d["settings"]["horizons"]
+    nmax = max(horizons)
+    rows = [r for r in d["windows"] if r["scenario"] == "udds_v24_g1" and r["n"] == nmax]
+    if rows:
+        r0 = rows[0]
+        out += [f"**udds_v24_g1 (γ = 1, the fan modulates), N_p = {nmax}, {r0['steps']} samples** (ms; "
+                f"`dJ` vs `fast`)", ""]
+        out += _table(["solver", "setup s", "median", "p99", "cpu p99", "dJ", "fail", "steps run"],
+                      [[r["solver"] + (" (no compiler)" if r["solver"] == "fast-py" else ""), f"{r['setup_s']:.2f}",
+                        ms3(r["med_s"]), ms3(r["p99_s"]), ms3(r["cpu_p99_s"]), e1(r["dJ"]), str(r["fail"]),
+                        f"{r['done']}" + (" (budget)" if r["done"] < r["steps"] else "")] for r in rows])
+        out += ["", wrap("(A negative dJ of RTI/C-GMRES is possible: the closed-loop cost of a window is not "
+                         "what each horizon problem minimises.)"), ""]
+    wh = [x for x in d["whole"] if x["n"] == 400]
+    out += [f"**Whole trips, N_p = 400** (every sample; wall = the whole loop incl. the plant step)", ""]
+    out += _table(["scenario", "solver", "wall of the run", "median", "p99", "cpu p99", "dJ", "reinit"],
+                  [[SCEN_LABEL[x["scenario"]], x["solver"], f"{x['wall_s']:.3g} s", ms3(x["med_s"]), ms3(x["p99_s"]),
+                    ms3(x["cpu_p99_s"]), e1(x["dJ"]), "-" if x["reinit"] is None else str(x["reinit"])] for x in wh])
+    out += ["", "**Targets** (issue 6), from the same run:", "", "```", *check_targets(d), "```", ""]
+    # what the baselines did: failures and CasADi warnings, counted
+    bad = [r for r in d["windows"] if r["fail"] or r["warn"]]
+    if bad:
+        out += ["Baseline failures and CasADi warnings in this run (cells with any):", ""]
+        out += _table(["scenario", "N_p", "solver", "failed samples", "warnings", "dJ"],
+                      [[r["scenario"], str(r["n"]), r["solver"], f"{r['fail']} of {r['done']}", str(r["warn"]),
+                        e1(r["dJ"])] for r in bad])
+        out += [""]
+    else:
+        out += ["No solver failed a sample or printed a CasADi warning in this run.", ""]
+    over = [r for r in d["windows"] if r["done"] < r["steps"]]
+    if over:
+        out += [f"Cells stopped by the {d['settings']['budget_s']:g} s budget: "
+                + ", ".join(f"{r['solver']} {r['scenario']} N_p {r['n']} ({r['done']} of {r['steps']})" for r in over)
+                + ".", ""]
+    full = [f"# windows (steps marked * : stopped by the {d['settings']['budget_s']:g} s budget)", WINDOW_HEADER,
+            "-" * len(WINDOW_HEADER), *map(window_line, d["windows"]), "", "# whole closed-loop runs", WHOLE_HEADER,
+            "-" * len(WHOLE_HEADER), *map(whole_line, d["whole"])]
+    out += ["<details><summary>All rows of that run</summary>", "", "```", *full, "```", "</details>"]
+    return "\n".join(out)
+
+
+def block_profile(d) -> str:
+    rows = d["profile"]
+    out = [wrap(f"Thread CPU time of single calls (median of repeated calls, C kernel, N_p = {rows[0]['n']}, a UDDS "
+           f"γ = 1 sample where {rows[0]['interior_inputs']} of the {rows[0]['n']} inputs are inside the box), "
+           f"committed run:"), ""]
+    out += _table(["call", "Newton iterations", "cpu median", "per stage and iteration"],
+                  [[r["call"], str(r["iterations"]), f"{r['cpu_med_s'] * 1e6:.1f} µs",
+                    f"{r['cpu_med_s'] * 1e9 / (r['n'] * max(1, r['iterations'])):.0f} ns"] for r in rows])
+    return "\n".join(out)
+
+
+def block_cgmres(d) -> str:
+    cg = [r for r in d["windows"] if r["solver"] == "cgmres"]
+    raw = [r for r in d["windows"] if r["solver"] == "cgmres-raw"]
+    out = []
+    if cg and raw:
+        wr = max(raw, key=lambda r: r["dJ"])
+        wc = max(cg, key=lambda r: abs(r["dJ"]))
+        out += [wrap(f"In the committed run the worst window of raw C/GMRES (`cgmres-raw`) costs {wr['dJ']:+.1e} "
+                f"relative to `fast` ({wr['scenario']}, N_p {wr['n']}); with the safeguard the largest |dJ| of "
+                f"`cgmres` over all windows is {abs(wc['dJ']):.1e} ({wc['scenario']}, N_p {wc['n']})."), ""]
+    sw = d["reinit_sweep"]
+    if sw:
+        rels = sorted({r["cg_reinit_rel"] for r in sw})
+        cases = []
+        for r in sw:
+            if (r["scenario"], r["n"]) not in cases:
+                cases.append((r["scenario"], r["n"]))
+        out += ["Closed-loop `J/J_fast - 1` and re-initialisation count over whole trips, per `cg_reinit_rel`:", ""]
+        body = []
+        for sc, n in cases:
+            cells = []
+            for rel in rels:
+                r = _one(sw, scenario=sc, n=n, cg_reinit_rel=rel)
+                cells.append(f"{r['dJ']:+.1e}, {r['reinit']}")
+            body.append([f"{SCEN_LABEL[sc]}, N_p {n}", *cells])
+        out += _table(["case", *[f"{rel:.0e}" + (" (default)" if rel == 1e-6 else "") for rel in rels]], body)
+    return "\n".join(out)
+
+
+def block_headline(d, hil) -> str:
+    nmax = max(d["settings"]["horizons"])
+    g = {r["solver"]: r for r in d["windows"] if r["scenario"] == "udds_v24_g1" and r["n"] == nmax}
+
+    def mp(name):
+        r = g.get(name)
+        return "-" if r is None else f"{ms3(r['med_s'])} / {ms3(r['p99_s'])} ms"
+
+    us = [x for x in d["whole"] if x["scenario"].startswith("us06x4") and x["n"] == 400 and x["solver"] == "fast"]
+    dp = [x for x in d["dp"] if x["scenario"].startswith("us06x4")]
+    text = (f"Headline numbers of the full benchmark (`benchmarks/results.json`, {d['started']}; the "
+            f"{d['host']['cpus']}-CPU host is shared, load average {_load(d['load_start'])} at the start and "
+            f"{_load(d['load_end'])} at the end, so wall times include other processes; N_p = {nmax}, UDDS with "
+            f"w2 = 1, same problem and equal cost for every solver), median / p99 per step: the converged fast "
+            f"solver {mp('fast')}, RTI {mp('rti')}, CasADi IPOPT multiple shooting {mp('ipopt-ms')}, single "
+            f"shooting {mp('ipopt-ss')}, do-mpc {mp('do-mpc')}")
+    if us:
+        text += f"; a whole 4×US06 closed loop at N_p 400 takes {max(x['wall_s'] for x in us):.2g} s"
+    if dp:
+        text += f", DP over 4×US06 {max(x['wall_s'] for x in dp):.2g} s"
+    text += "."
+    if hil is not None:
+        h, c = hil["hil"], hil["comparison"]
+        ctrl = hil["controller"]
+        text += (f" In the HIL (`benchmarks/hil_results.json`: scenario {hil['scenario']}, {ctrl.get('type')} "
+                 f"{ctrl.get('solver', '')} N_p {ctrl.get('horizon', '-')}, {hil['realtime_factor']:g}× real time, "
+                 f"{hil['plant_step_s'] * 1e3:g} ms plant step, python-can `virtual`, load average "
+                 f"{_load(hil['load_start'])}) the ECU's turnaround p99 was {h['turnaround_p99_ms']:.2f} ms and the "
+                 f"largest MIL-vs-HIL temperature difference {c['max_abs_temp_diff_k']:.1e} K over "
+                 f"{c['samples']} samples.")
+    return wrap(text)
+
+
+def blocks(bench, hil) -> dict[Path, dict[str, str]]:
+    return {BENCH_README: {"scenarios": block_scenarios(bench), "noise": block_noise(bench),
+                           "results": block_results(bench), "profile": block_profile(bench),
+                           "cgmres": block_cgmres(bench)},
+            MAIN_README: {"headline": block_headline(bench, hil)}}
+
+
+def _marker(name):
+    return (f"<!-- bench:begin {name} (generated by benchmarks/render.py from the JSON: do not edit) -->",
+            f"<!-- bench:end {name} -->")
+
+
+def replace_block(text: str, name: str, body: str, where: str) -> str:
+    begin, end = _marker(name)
+    pat = re.compile(re.escape(begin) + r"\n.*?\n?" + re.escape(end), re.S)
+    if len(pat.findall(text)) != 1:
+        raise SystemExit(f"{where}: expected one block '{name}' between {begin} and {end}")
+    return pat.sub(lambda _m: f"{begin}\n{body}\n{end}", text)
+
+
+def rendered(bench, hil) -> dict[Path, str]:
+    """Each README's full text as the JSON renders it."""
+    out = {}
+    for path, parts in blocks(bench, hil).items():
+        text = path.read_text()
+        for name, body in parts.items():
+            text = replace_block(text, name, body, str(path))
+        out[path] = text
+    return out
+
+
+def load_json(path: Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--hil", type=Path, default=HIL_RESULTS)
+    ap.add_argument("--check", action="store_true", help="exit 1 if a README is not what the JSON renders")
+    args = ap.parse_args(argv)
+    bench = load_json(args.results)
+    if bench is None:
+        raise SystemExit(f"{args.results}: missing (run benchmarks/bench_nmpc.py --json {args.results})")
+    drift = []
+    for path, text in rendered(bench, load_json(args.hil)).items():
+        if path.read_text() != text:
+            drift.append(path)
+            if not args.check:
+                path.write_text(text)
+                print(f"rewrote {path.relative_to(ROOT)}")
+    if args.check and drift:
+        print("not what the JSON renders: " + ", ".join(str(p.relative_to(ROOT)) for p in drift)
+              + " (run benchmarks/render.py)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
