@@ -36,8 +36,11 @@ VCAN_TESTS := $(shell grep -l 'mark.vcan' tests/test_*.py 2>/dev/null)
 test-vcan: install
 	launch_scripts/vm/pytest-vcan --timeout 1800 -q -p no:cacheprovider $(VCAN_TESTS)
 
+## full benchmark + HIL figures into the committed JSON, then the README tables from it
 bench: install
-	$(PY) benchmarks/bench_nmpc.py
+	$(PY) benchmarks/bench_nmpc.py --json benchmarks/results.json
+	$(PY) benchmarks/hil_numbers.py --json benchmarks/hil_results.json
+	$(PY) benchmarks/render.py
 
 bench-quick: install
 	$(PY) benchmarks/bench_nmpc.py --quick
