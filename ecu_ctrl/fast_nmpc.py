@@ -63,7 +63,10 @@ The same algorithms exist twice: in C (``_fastnmpc/fastnmpc.c``, compiled on fir
 with the system C compiler into a per-user cache and loaded with ctypes) and in pure
 Python/numpy below (the fallback when no compiler is available, and the readable
 reference the C code mirrors; ~100x slower).  ``backend="auto"`` takes C when it builds;
-``BTMS_FASTNMPC_BACKEND=python`` forces the fallback.  The C kernel does the whole solve
+``BTMS_FASTNMPC_BACKEND=python`` forces the fallback.  The C source builds warning-free
+under ``-Wall -Wextra -Werror``, checks the workspace length Python hands it (a short one
+raises SolverError), and runs the agreement tests under ASan + UBSan
+(tests/test_fastnmpc_kernel.py).  The C kernel does the whole solve
 (preview hold, heat, iterations, plan expansion) in one call without allocation; per
 sample the cost is ~8 us of Python/ctypes plus ~40 ns per stage and iteration, mostly
 the V^m power and the phi series of c(V) (reused for equal consecutive inputs: the
