@@ -238,7 +238,9 @@ def block_cgmres(d) -> str:
         wc = max(cg, key=lambda r: abs(r["dJ"]))
         out += [wrap(f"In the committed run the worst window of raw C/GMRES (`cgmres-raw`) costs {wr['dJ']:+.1e} "
                 f"relative to `fast` ({wr['scenario']}, N_p {wr['n']}); with the safeguard the largest |dJ| of "
-                f"`cgmres` over all windows is {abs(wc['dJ']):.1e} ({wc['scenario']}, N_p {wc['n']})."), ""]
+                f"`cgmres` over all windows is {abs(wc['dJ']):.1e} ({wc['scenario']}, N_p {wc['n']}). Its median "
+                f"turnaround is {min(r['x_med'] for r in cg):.1f}x to {max(r['x_med'] for r in cg):.1f}x `fast`'s "
+                f"across the windows."), ""]
     sw = d["reinit_sweep"]
     if sw:
         rels = sorted({r["cg_reinit_rel"] for r in sw})
