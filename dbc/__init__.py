@@ -1,18 +1,25 @@
 """The rig's CAN contract: ``btms.dbc`` and the codec both processes use."""
 from dbc.codec import (
+    ACCEPT_REASONS,
+    COUNT_KEYS,
     COUNTER_MODULO,
     DEFAULT_DBC_PATH,
     REJECT_REASONS,
     TIMEOUT_CYCLES,
     CodecError,
+    E2EEvent,
+    E2EResult,
+    E2EStatus,
     Frame,
     LogReport,
     MessageLogStats,
     MessageMonitor,
+    MessageState,
     Packer,
     check_log,
     crc8_j1850,
     cycle_time_s,
+    default_max_delta,
     e2e_crc,
     load_database,
     message_names,
@@ -20,6 +27,8 @@ from dbc.codec import (
 )
 
 __all__ = [
+    "ACCEPT_REASONS", "COUNT_KEYS", "E2EEvent", "E2EResult", "E2EStatus", "MessageState",
+    "default_max_delta",
     "COUNTER_MODULO", "DEFAULT_DBC_PATH", "REJECT_REASONS", "TIMEOUT_CYCLES",
     "CodecError", "Frame", "LogReport", "MessageLogStats", "MessageMonitor", "Packer",
     "check_log", "crc8_j1850", "cycle_time_s", "e2e_crc", "load_database",

@@ -10,10 +10,13 @@ times; this module adds the end-to-end protection that a DBC cannot express:
   SWS CRC Library check value 0x4B over "123456789") over the CAN ID as a
   16-bit data ID (low byte first) followed by the other data bytes in order, in
   the style of AUTOSAR E2E profile 1 -- so a frame copied to another ID fails;
-* a receiver accepts a frame only if its DLC, CRC, counter (exactly +1 mod 16
-  on the previous CRC-valid frame of that ID; the first frame is accepted) and
-  every signal's DBC [min, max] are right; anything else is counted by reason
-  and never changes the stored values;
+* a receiver accepts a frame only if its DLC, CRC, counter and every signal's DBC
+  [min, max] are right.  The counter check is AUTOSAR E2E profile 1's state
+  machine (:class:`MessageMonitor`): advances of 1..MaxDelta accepted (the gap
+  counted as frames lost), repeats counted apart from errors, the same counter
+  with other data a sequence conflict (a second sender), and the first frame
+  after a timeout accepted (a restarted sender).  Every outcome is counted by
+  reason; a rejected frame never changes the stored values;
 * a message is valid while its last accepted frame is younger than
   ``TIMEOUT_CYCLES`` (3) GenMsgCycleTime; exactly 3 cycle times old is timed out.
 
@@ -21,6 +24,8 @@ Time is always passed in (bus timestamps); nothing here reads a clock.
 """
 from __future__ import annotations
 
+import collections
+import enum
 import functools
 import math
 import statistics
@@ -38,7 +43,6 @@ TIMEOUT_CYCLES = 3
 COUNTER_MODULO = 16
 COUNTER_SUFFIX = "_Counter"
 CRC_SUFFIX = "_CRC"
-REJECT_REASONS = ("dlc", "crc", "counter", "range", "unknown_id")
 _TIME_EPS_S = 1e-9      # float slack so that "exactly 3 cycles" is timed out deterministically,
 _TIME_EPS_ULPS = 8      # plus a few ulps: epoch timestamps (~1.7e9 s) resolve only ~0.24 us
 
@@ -89,6 +93,8 @@ class _Spec:
     counter_signal: str
     crc_signal: str
     crc_byte: int
+    counter_byte: int                                      # the 4-bit counter lies in one byte
+    counter_shift: int
     cycle_time_s: float
     ranges: Mapping[str, tuple[float, float, float]]      # signal -> (min, max, tolerance)
     data_signals: tuple[str, ...]                          # everything but counter and CRC
@@ -113,6 +119,8 @@ def _build_specs(db: cantools.database.Database, source: str) -> dict[str, _Spec
         c, k = sigs[counter], sigs[crc]
         if (c.length, c.is_signed, c.scale, c.offset) != (4, False, 1, 0):
             raise CodecError(f"{where}: {counter} must be a 4-bit unsigned raw signal")
+        if c.byte_order != "little_endian" or c.start % 8 > 4:
+            raise CodecError(f"{where}: {counter} must be little endian inside one byte")
         if (k.length, k.is_signed, k.scale, k.offset, k.start % 8) != (8, False, 1, 0, 0):
             raise CodecError(f"{where}: {crc} must be one byte-aligned unsigned raw byte")
         ranges = {}
@@ -122,6 +130,7 @@ def _build_specs(db: cantools.database.Database, source: str) -> dict[str, _Spec
             ranges[s.name] = (float(s.minimum), float(s.maximum), abs(float(s.scale)) * 1e-6)
         specs[msg.name] = _Spec(
             message=msg, counter_signal=counter, crc_signal=crc, crc_byte=k.start // 8,
+            counter_byte=c.start // 8, counter_shift=c.start % 8,
             cycle_time_s=msg.cycle_time / 1000.0, ranges=ranges,
             data_signals=tuple(n for n in sigs if n not in (counter, crc)),
             data_signal_set=frozenset(n for n in sigs if n not in (counter, crc)))
@@ -298,39 +307,147 @@ class Packer:
 
 # ---------------------------------------------------------------------- receiving
 
+class E2EStatus(str, enum.Enum):
+    """Outcome of checking one frame, in the vocabulary of AUTOSAR E2E profile 1
+    (E2E_P01CheckStatusType; ERROR covers the profile's WRONGCRC and our DLC/range checks)."""
+
+    OK = "OK"                          # counter advanced by exactly 1
+    OKSOMELOST = "OKSOMELOST"          # advanced by 2..MaxDelta: frames lost, still accepted
+    INITIAL = "INITIAL"                # first frame, or first after a timeout/resync: accepted
+    REPEATED = "REPEATED"              # the same frame again (duplicate, replay, stuck): no new data
+    WRONGSEQUENCE = "WRONGSEQUENCE"    # counter out of the window, or a sequence conflict
+    ERROR = "ERROR"                    # DLC, CRC or range
+    NONEWDATA = "NONEWDATA"            # nothing valid received within the timeout (query only)
+
+
+class MessageState(str, enum.Enum):
+    """What a receiver may do with a message at a given time (:meth:`MessageMonitor.state`)."""
+
+    NODATA = "NODATA"        # no frame accepted yet (start-up)
+    VALID = "VALID"          # last accepted frame younger than the timeout: use its values
+    TIMEOUT = "TIMEOUT"      # last accepted frame too old: the next authentic frame re-initialises
+    CONFLICT = "CONFLICT"    # a second sender on the ID: nothing accepted until quiet for a timeout
+
+
+#: per-message counters, every one readable by the nodes (``MessageMonitor.counts``)
+ACCEPT_REASONS = ("ok", "ok_some_lost", "initial", "resync")
+REJECT_REASONS = ("dlc", "crc", "range", "wrong_sequence", "conflict", "held", "unknown_id")
+COUNT_KEYS = ACCEPT_REASONS + ("repeated", "lost") + REJECT_REASONS[:-1]
+_STATUS_OF = {"ok": E2EStatus.OK, "ok_some_lost": E2EStatus.OKSOMELOST, "initial": E2EStatus.INITIAL,
+              "resync": E2EStatus.INITIAL, "repeated": E2EStatus.REPEATED,
+              "wrong_sequence": E2EStatus.WRONGSEQUENCE, "conflict": E2EStatus.WRONGSEQUENCE,
+              "held": E2EStatus.WRONGSEQUENCE, "dlc": E2EStatus.ERROR, "crc": E2EStatus.ERROR,
+              "range": E2EStatus.ERROR, "unknown_id": E2EStatus.ERROR}
+
+
+def default_max_delta(timeout_cycles: float = TIMEOUT_CYCLES) -> int:
+    """MaxDelta that loses no good frame to random loss: while a message is still valid
+    (younger than ``timeout_cycles`` cycle times) its sender can have sent at most
+    ceil(timeout_cycles) frames, so a counter advance up to that is the same sender after
+    losses; a longer gap times the message out and the next frame re-initialises anyway.
+    Capped at 7: the windows ahead (accepted) and behind (repeats, conflicts) of the
+    counter head, max_delta values each, must not overlap in the 16 counter values."""
+    return max(1, min(7, math.ceil(timeout_cycles - 1e-9)))
+
+
+@dataclass(frozen=True)
+class E2EResult:
+    """What :meth:`MessageMonitor.check` found for one frame."""
+
+    message: str | None        # None for an unknown ID
+    status: E2EStatus
+    reason: str                # one of ACCEPT_REASONS, "repeated", or one of REJECT_REASONS
+    lost: int = 0              # frames lost before this one (counter gap), when accepted
+    values: dict | None = None  # decoded signals, only when accepted
+
+    @property
+    def accepted(self) -> bool:
+        return self.values is not None
+
+
+@dataclass(frozen=True)
+class E2EEvent:
+    """A change of a message's receive state, stamped with the frame's bus time: the nodes
+    log these (``MessageMonitor.drain_events``)."""
+
+    timestamp_s: float
+    message: str
+    event: str                 # initial, reinit, resync, conflict, conflict_end
+    detail: str = ""
+
+
 @dataclass
 class _State:
     spec: _Spec
     values: dict | None = None
-    timestamp_s: float | None = None
-    last_counter: int | None = None
-    accepted: int = 0
-    rejects: dict = field(default_factory=lambda: {r: 0 for r in REJECT_REASONS if r != "unknown_id"})
+    timestamp_s: float | None = None        # bus time of the last accepted frame
+    last_counter: int | None = None         # counter of the last authentic in-sequence frame
+    history: dict = field(default_factory=dict)   # counter -> frame bytes, the window behind last_counter
+    candidate: int | None = None            # counter of the last WRONGSEQUENCE frame (resync candidate)
+    resync_s: float | None = None           # bus time of the last resync
+    conflict_s: float | None = None         # bus time of the last conflict seen (None = no conflict)
+    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=COUNTER_MODULO))
+    status: E2EStatus = E2EStatus.NONEWDATA
+    counts: dict = field(default_factory=lambda: {k: 0 for k in COUNT_KEYS})
+
+    @property
+    def accepted(self) -> int:
+        c = self.counts
+        return c["ok"] + c["ok_some_lost"] + c["initial"] + c["resync"]
+
+    def rejects(self) -> dict[str, int]:
+        return {r: self.counts[r] for r in REJECT_REASONS[:-1]}
 
 
 class MessageMonitor(can.Listener):
     """Checks the frames one node receives and keeps the last valid values.
 
-    ``receiver=None`` monitors every message of the DBC (log checking).  Use it
-    directly as a python-can Listener (``can.Notifier(bus, [monitor])``) or call
-    :meth:`update` with the bus timestamp.  Timestamps are bus seconds; with a
-    real-time factor k every sender runs k times faster, so cycle times and the
-    timeout shrink by k.  ``cycle_times_s`` overrides DBC cycle times (in
-    simulated seconds), e.g. when a scenario sets another controller sample time.
+    The E2E check follows AUTOSAR E2E profile 1, per message (see ``docs/contract.md``):
+
+    * DLC, then CRC (a corrupted frame never touches the sequence state), then the counter:
+      an advance of 1 is OK, of 2..``max_delta`` OKSOMELOST (the gap counted as ``lost``);
+    * the same counter with the same bytes is REPEATED: counted apart from errors, never
+      fatal, but not new data (a duplicate or a stuck frame does not keep a message alive);
+    * the same counter with other bytes is a *sequence conflict* -- two senders on one ID
+      (a spoofer continuing the counter): the message is invalidated at once and held in
+      ``MessageState.CONFLICT`` (nothing accepted) until no conflict was seen for a timeout;
+      two resynchronisations within a timeout (two interleaved counters) count as a conflict too;
+    * any other counter is WRONGSEQUENCE and becomes the resync candidate: the next frame
+      continuing it is accepted (a sender restarted within the timeout costs one frame);
+    * after a timeout (last accepted frame ``timeout_cycles`` cycles old) the first authentic
+      frame is accepted as INITIAL whatever its counter: a restarted sender counts from its
+      first frame.  A frame identical to a recent one stays REPEATED even then.
+    * an authentic, in-sequence frame with a value outside its DBC [min, max] is rejected
+      (``range``) but keeps the sequence, so the next good frame is accepted.
+
+    ``receiver=None`` monitors every message of the DBC (log checking).  Use it as a
+    python-can Listener (``can.Notifier(bus, [monitor])``) or call :meth:`update`/:meth:`check`
+    with the bus timestamp.  Timestamps are bus seconds; with a real-time factor k every
+    sender runs k times faster, so cycle times and the timeout shrink by k.  ``cycle_times_s``
+    overrides DBC cycle times (in simulated seconds), e.g. another controller sample time.
     Thread-safe: the Notifier thread updates while the control loop reads.
     """
 
     def __init__(self, receiver: str | None, db=None, *, realtime_factor: float = 1.0,
                  cycle_times_s: Mapping[str, float] | None = None,
-                 timeout_cycles: float = TIMEOUT_CYCLES):
+                 timeout_cycles: float = TIMEOUT_CYCLES, max_delta: int | None = None):
         self._db, specs = _specs_for(db)
         if not (math.isfinite(realtime_factor) and realtime_factor > 0):
             raise CodecError(f"realtime_factor = {realtime_factor!r}: must be finite and > 0")
         if not (math.isfinite(timeout_cycles) and timeout_cycles > 0):
             raise CodecError(f"timeout_cycles = {timeout_cycles!r}: must be finite and > 0")
+        if max_delta is None:
+            max_delta = default_max_delta(timeout_cycles)
+        if isinstance(max_delta, bool) or not isinstance(max_delta, int) or not 1 <= max_delta <= 7:
+            raise CodecError(f"max_delta = {max_delta!r}: must be an integer in [1, 7] "
+                             f"(the {COUNTER_MODULO} counter values hold both windows)")
         self.receiver = receiver
         self.realtime_factor = float(realtime_factor)
         self.timeout_cycles = float(timeout_cycles)
+        self.max_delta = max_delta
+        # the window behind the counter head (repeats, conflicts) is as wide as the one ahead:
+        # a wider one would take a sender's jump of a little more than max_delta for a conflict
+        self._back = max_delta
         mine = {n: s for n, s in specs.items()
                 if receiver is None or receiver in s.message.receivers}
         if not mine:
@@ -343,12 +460,15 @@ class MessageMonitor(can.Listener):
             if not (math.isfinite(value) and value > 0):
                 raise CodecError(f"cycle_times_s[{name!r}] = {value!r}: must be finite and > 0 s")
             self._cycle_s[name] = float(value)
+        self._timeout_s = {n: self.timeout_cycles * c / self.realtime_factor
+                           for n, c in self._cycle_s.items()}
         self._states = {n: _State(s) for n, s in mine.items()}
         self._by_id = {s.message.frame_id: self._states[n] for n, s in mine.items()}
         self._lock = threading.Lock()
         self.unknown_id_count = 0
         self.ignored_frames = 0            # error and remote frames
         self.last_reject: tuple[str | None, str] | None = None   # (message or None, reason)
+        self._events: collections.deque[E2EEvent] = collections.deque(maxlen=1024)
 
     # -- python-can Listener
     def on_message_received(self, msg: can.Message) -> None:
@@ -362,45 +482,133 @@ class MessageMonitor(can.Listener):
         return self.update(msg.arbitration_id, msg.data, msg.timestamp,
                            is_extended_id=msg.is_extended_id)
 
+    def check_message(self, msg: can.Message) -> E2EResult:
+        """:meth:`check` for a python-can Message; error and remote frames give reason
+        ``ignored`` (counted in ``ignored_frames``)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            with self._lock:
+                self.ignored_frames += 1
+            return E2EResult(None, E2EStatus.ERROR, "ignored")
+        return self.check(msg.arbitration_id, msg.data, msg.timestamp, is_extended_id=msg.is_extended_id)
+
     def update(self, arbitration_id: int, data: bytes | bytearray, timestamp_s: float, *,
                is_extended_id: bool = False) -> dict | None:
         """Check one frame; return its decoded signals if accepted, else None."""
+        return self.check(arbitration_id, data, timestamp_s, is_extended_id=is_extended_id).values
+
+    def check(self, arbitration_id: int, data: bytes | bytearray, timestamp_s: float, *,
+              is_extended_id: bool = False) -> E2EResult:
+        """Check one frame and say why it was accepted or not (status, reason, frames lost)."""
         with self._lock:
             state = None if is_extended_id else self._by_id.get(arbitration_id)
             if state is None:
                 self.unknown_id_count += 1
                 self.last_reject = (None, "unknown_id")
-                return None
-            reason, values = self._check(state, bytes(data))
-            if reason is not None:
-                state.rejects[reason] += 1
-                self.last_reject = (state.spec.message.name, reason)
-                return None
+                return E2EResult(None, E2EStatus.ERROR, "unknown_id")
+            name = state.spec.message.name
+            reason, lost, values = self._check(state, bytes(data), float(timestamp_s))
+            state.counts[reason] += 1
+            state.status = _STATUS_OF[reason]
+            if values is None:
+                if reason != "repeated":
+                    self.last_reject = (name, reason)
+                return E2EResult(name, state.status, reason)
+            state.counts["lost"] += lost
             state.values = values
             state.timestamp_s = float(timestamp_s)
-            state.accepted += 1
-            return dict(values)
+            return E2EResult(name, state.status, reason, lost, dict(values))
 
-    @staticmethod
-    def _check(state: _State, data: bytes) -> tuple[str | None, dict | None]:
+    def _timed_out(self, state: _State, since_s: float | None, now_s: float) -> bool:
+        if since_s is None:
+            return True
+        eps = _TIME_EPS_S + _TIME_EPS_ULPS * math.ulp(max(abs(now_s), abs(since_s)))
+        return (now_s - since_s) >= self._timeout_s[state.spec.message.name] - eps
+
+    def _event(self, t: float, state: _State, event: str, detail: str = "") -> None:
+        self._events.append(E2EEvent(t, state.spec.message.name, event, detail))
+
+    def _remember(self, state: _State, counter: int, data: bytes) -> None:
+        """Make ``counter`` the sequence head and keep the frames of the window behind it."""
+        state.last_counter = counter
+        hist = state.history
+        hist[counter] = data
+        back = self._back
+        for c in [c for c in hist if (counter - c) % COUNTER_MODULO > back]:
+            del hist[c]
+
+    def _check(self, state: _State, data: bytes, t: float) -> tuple[str, int, dict | None]:
         spec = state.spec
         msg = spec.message
         if len(data) != msg.length:
-            return "dlc", None
+            return "dlc", 0, None
         if data[spec.crc_byte] != e2e_crc(msg.frame_id, data, spec.crc_byte):
-            return "crc", None
-        try:
-            values = msg.decode(data, decode_choices=False, scaling=True)
-        except Exception:                     # cannot happen for a full-length frame; be safe
-            return "range", None
-        counter = values[spec.counter_signal]
-        previous, state.last_counter = state.last_counter, counter   # resync on every authentic frame
-        if previous is not None and counter != (previous + 1) % COUNTER_MODULO:
-            return "counter", None
+            return "crc", 0, None
+        counter = (data[spec.counter_byte] >> spec.counter_shift) & 0x0F
+        hist = state.history
+        recent = state.recent               # authentic frames seen lately, conflicting ones too
+        known = data in recent
+        if not known:
+            recent.append(data)
+        if state.conflict_s is not None:
+            if not self._timed_out(state, state.conflict_s, t):
+                # held: keep tracking the sequence so that a continuing second sender keeps
+                # the hold, but accept nothing
+                seen = hist.get(counter)
+                if seen is not None and seen != data:
+                    state.conflict_s = t
+                    return "conflict", 0, None
+                if seen is None and state.last_counter is not None and \
+                        1 <= (counter - state.last_counter) % COUNTER_MODULO <= self.max_delta:
+                    self._remember(state, counter, data)
+                return "held", 0, None
+            state.conflict_s = None
+            self._event(t, state, "conflict_end", "no conflict for a timeout")
+            state.timestamp_s = None                       # re-initialise below
+        reason, lost = None, 0
+        if self._timed_out(state, state.timestamp_s, t):
+            if known:
+                return "repeated", 0, None                 # a stuck or replayed frame is no restart
+            first = state.last_counter is None
+            hist.clear()
+            state.candidate = None
+            reason = "initial"
+            self._event(t, state, "initial" if first else "reinit",
+                        f"counter {counter}" + ("" if first else " after a timeout"))
+        else:
+            delta = (counter - state.last_counter) % COUNTER_MODULO
+            if 1 <= delta <= self.max_delta:
+                reason, lost = ("ok", 0) if delta == 1 else ("ok_some_lost", delta - 1)
+                state.candidate = None
+            elif counter in hist:
+                if hist[counter] == data:
+                    return "repeated", 0, None
+                return self._enter_conflict(state, t, f"counter {counter} seen with other data")
+            elif state.candidate is not None and \
+                    1 <= (counter - state.candidate) % COUNTER_MODULO <= self.max_delta:
+                if state.resync_s is not None and not self._timed_out(state, state.resync_s, t):
+                    return self._enter_conflict(state, t, "two resynchronisations within a timeout")
+                state.resync_s = t
+                state.candidate = None
+                hist.clear()
+                reason = "resync"
+                self._event(t, state, "resync", f"counter {state.last_counter} -> {counter}")
+            else:
+                state.candidate = counter
+                return "wrong_sequence", 0, None
+        self._remember(state, counter, data)
+        values = msg.decode(data, decode_choices=False, scaling=True)
         for name, (lo, hi, tol) in spec.ranges.items():
             if not lo - tol <= values[name] <= hi + tol:
-                return "range", None
-        return None, values
+                return "range", 0, None
+        return reason, lost, values
+
+    def _enter_conflict(self, state: _State, t: float, detail: str) -> tuple[str, int, None]:
+        if state.conflict_s is None:
+            self._event(t, state, "conflict", detail)
+        state.conflict_s = t
+        state.timestamp_s = None        # invalid at once: the node's timeout path goes safe
+        state.candidate = None
+        return "conflict", 0, None
 
     # -- queries
     def _state(self, name: str) -> _State:
@@ -417,16 +625,41 @@ class MessageMonitor(can.Listener):
 
     def timeout_s(self, name: str) -> float:
         """Age (bus seconds) at which a message is timed out."""
-        return self.timeout_cycles * self.cycle_time_s(name) / self.realtime_factor
+        self._state(name)
+        return self._timeout_s[name]
 
     def is_valid(self, name: str, now_s: float) -> bool:
-        """True when a valid frame arrived less than the timeout before ``now_s``."""
+        """True when a valid frame arrived less than the timeout before ``now_s``
+        (False while the message is held in a sequence conflict)."""
         with self._lock:
-            ts = self._state(name).timestamp_s
-        if ts is None:
-            return False
-        eps = _TIME_EPS_S + _TIME_EPS_ULPS * math.ulp(max(abs(now_s), abs(ts)))
-        return (now_s - ts) < self.timeout_s(name) - eps
+            st = self._state(name)
+            return not self._timed_out(st, st.timestamp_s, now_s)
+
+    def state(self, name: str, now_s: float) -> MessageState:
+        """NODATA, VALID, TIMEOUT or CONFLICT at ``now_s`` (bus seconds)."""
+        with self._lock:
+            st = self._state(name)
+            if st.conflict_s is not None and not self._timed_out(st, st.conflict_s, now_s):
+                return MessageState.CONFLICT
+            if not self._timed_out(st, st.timestamp_s, now_s):
+                return MessageState.VALID
+            return MessageState.NODATA if st.last_counter is None else MessageState.TIMEOUT
+
+    def in_conflict(self, name: str, now_s: float) -> bool:
+        """True while a second sender on the message's ID is suspected: go safe."""
+        return self.state(name, now_s) is MessageState.CONFLICT
+
+    def status(self, name: str, now_s: float | None = None) -> E2EStatus:
+        """E2E status of the message's last frame; NONEWDATA before the first frame, or
+        when ``now_s`` is given and nothing valid arrived within the timeout."""
+        with self._lock:
+            st = self._state(name)
+            if now_s is not None:
+                if st.conflict_s is not None and not self._timed_out(st, st.conflict_s, now_s):
+                    return E2EStatus.WRONGSEQUENCE
+                if self._timed_out(st, st.timestamp_s, now_s):
+                    return E2EStatus.NONEWDATA
+            return st.status
 
     def age_s(self, name: str, now_s: float) -> float:
         with self._lock:
@@ -448,16 +681,36 @@ class MessageMonitor(can.Listener):
             return self._state(name).accepted
 
     def rejects(self, name: str) -> dict[str, int]:
-        """Rejected frames of one message by reason (dlc, crc, counter, range)."""
+        """Rejected frames of one message by reason (dlc, crc, range, wrong_sequence,
+        conflict, held).  Repeats are not rejects: see :meth:`counts`."""
         with self._lock:
-            return dict(self._state(name).rejects)
+            return self._state(name).rejects()
 
     def reject_total(self, name: str | None = None) -> int:
         """Rejected frames of one message, or of all monitored messages (unknown IDs
         are foreign traffic and not included; see ``unknown_id_count``)."""
         with self._lock:
             states = [self._state(name)] if name else list(self._states.values())
-            return sum(sum(s.rejects.values()) for s in states)
+            return sum(sum(s.rejects().values()) for s in states)
+
+    def counts(self, name: str | None = None) -> dict[str, int]:
+        """Every per-reason counter (``COUNT_KEYS``) of one message; without a name the sums
+        over all monitored messages plus ``unknown_id`` and ``ignored`` (error/remote frames)."""
+        with self._lock:
+            if name is not None:
+                return dict(self._state(name).counts)
+            out = {k: sum(s.counts[k] for s in self._states.values()) for k in COUNT_KEYS}
+            out["unknown_id"] = self.unknown_id_count
+            out["ignored"] = self.ignored_frames
+            return out
+
+    def drain_events(self) -> list[E2EEvent]:
+        """State changes since the last call (initial, reinit, resync, conflict,
+        conflict_end), oldest first; at most the last 1024 are kept."""
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+        return out
 
     @property
     def message_names(self) -> tuple[str, ...]:
@@ -476,6 +729,7 @@ class MessageLogStats:
     cycle_median_s: float | None            # None with fewer than two frames
     cycle_min_s: float | None
     cycle_max_s: float | None
+    counts: dict[str, int] = field(default_factory=dict)   # every E2E counter (COUNT_KEYS)
 
 
 @dataclass
@@ -495,6 +749,9 @@ class LogReport:
             bad = {r: n for r, n in m.rejects.items() if n}
             if bad:
                 out.append(f"{m.name}: rejected frames {bad}")
+            lost, repeated = m.counts.get("lost", 0), m.counts.get("repeated", 0)
+            if lost or repeated:
+                out.append(f"{m.name}: {lost} frame(s) lost (counter gaps), {repeated} repeated")
             if m.cycle_median_s is not None:
                 rel = m.cycle_median_s / m.expected_cycle_s - 1.0
                 if abs(rel) > self.cycle_tolerance:
@@ -551,7 +808,8 @@ def check_log(path: str | Path, db=None, *, realtime_factor: float = 1.0,
             rejects=monitor.rejects(name),
             expected_cycle_s=monitor.cycle_time_s(name) / realtime_factor,
             cycle_median_s=statistics.median(gaps) if gaps else None,
-            cycle_min_s=min(gaps) if gaps else None, cycle_max_s=max(gaps) if gaps else None)
+            cycle_min_s=min(gaps) if gaps else None, cycle_max_s=max(gaps) if gaps else None,
+            counts=monitor.counts(name))
     return LogReport(path=str(path), frames=frames, unknown_ids=unknown,
                      ignored_frames=monitor.ignored_frames, messages=stats,
                      cycle_tolerance=cycle_tolerance)

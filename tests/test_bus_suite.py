@@ -231,13 +231,14 @@ class TestBusContract:
             (with_data(first, wrong_crc), "crc"),
             (with_data(first, flipped), "crc"),
             (with_data(first, first.data, arbitration_id=meas_id), "crc"),     # copied to another ID
-            (first, "counter"),                                                # stalled (a replay)
-            (good(2, 30.0), "counter"),                                        # skipped 1; resyncs to 2
+            (first, "repeated"),                                               # a replay: no new data, no error
+            (good(2, 30.0), "ok_some_lost"),                                   # skipped 1: accepted, 1 lost
             (with_data(first, first.data[:7]), "dlc"),
             (with_data(first, out_of_range), "range"),                         # counter 3 in sequence
             (with_data(first, first.data, is_extended_id=True), "unknown_id"),
             (with_data(first, b"", is_remote_frame=True, dlc=8), "ignored"),
-            (good(4, 20.0), None),
+            (good(4, 20.0), "ok"),
+            (good(4, 25.0), "conflict"),                                       # same counter, other data
         ]
         for msg, _ in cases:
             buses.plant.send(msg)
@@ -247,18 +248,21 @@ class TestBusContract:
             assert (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame) == \
                 (sent.arbitration_id, sent.is_extended_id, sent.is_remote_frame), k
             before_ignored = monitor.ignored_frames
-            values = monitor.update_from_message(msg)
-            if reason is None:
-                assert values is not None, (k, monitor.last_reject)
-                kept = values
+            result = monitor.check_message(msg)
+            assert result.reason == (reason or "initial"), (k, result, reason)
+            if reason in (None, "ok", "ok_some_lost"):
+                assert result.values is not None, (k, result)
+                kept = result.values
             else:
-                assert values is None, (k, reason)
+                assert result.values is None, (k, reason)
                 if reason == "ignored":
                     assert monitor.ignored_frames == before_ignored + 1
-                else:
-                    assert monitor.last_reject[1] == reason, (k, monitor.last_reject, reason)
                 assert monitor.latest("PLANT_STATUS") == kept, f"frame {k} ({reason}) changed the values"
-        assert monitor.rejects("PLANT_STATUS") == {"dlc": 1, "crc": 2, "counter": 2, "range": 1}
+        assert monitor.rejects("PLANT_STATUS") == {"dlc": 1, "crc": 2, "range": 1, "wrong_sequence": 0,
+                                                   "conflict": 1, "held": 0}
+        counts = monitor.counts("PLANT_STATUS")
+        assert (counts["repeated"], counts["lost"]) == (1, 1)
+        assert monitor.in_conflict("PLANT_STATUS", got[-1].timestamp)
         assert monitor.rejects("PLANT_MEASUREMENTS")["crc"] == 1
         assert monitor.unknown_id_count == 1
         assert monitor.latest("PLANT_STATUS")["FanVelocityApplied"] == pytest.approx(20.0)

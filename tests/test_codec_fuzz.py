@@ -3,6 +3,7 @@ accepted exactly when an independent oracle (crccheck's CRC, canmatrix's decoder
 and the DBC's min/max, with the contract's counter rule) says it is valid."""
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 
 import canmatrix.formats
@@ -24,14 +25,17 @@ def frames():
 
 
 class Oracle:
-    """The contract's acceptance rule, written from the DBC comment, on independent parts."""
+    """The contract's acceptance rule, written from docs/contract.md, on independent parts
+    (crccheck's CRC, canmatrix's decoder, the DBC's min/max and cycle times)."""
+
+    MAX_DELTA = 3
 
     def __init__(self, frames, receiver):
         self.frames = {i: f for i, f in frames.items()
                        if receiver is None or receiver in f.receivers}
-        self.last_counter: dict[int, int] = {}
+        self.seq: dict[int, dict] = {}
 
-    def reason(self, ident, data, extended=False):
+    def reason(self, ident, data, t, extended=False):
         f = None if extended else self.frames.get(ident)
         if f is None:
             return "unknown_id"
@@ -42,23 +46,68 @@ class Oracle:
         protected = bytes([ident & 0xFF, ident >> 8]) + data[:crc_byte] + data[crc_byte + 1:]
         if data[crc_byte] != Crc8SaeJ1850.calc(protected):
             return "crc"
-        decoded = f.decode(bytes(data))
-        counter = decoded[f"{f.name}_Counter"].raw_value
-        previous, self.last_counter[ident] = self.last_counter.get(ident), counter
-        if previous is not None and counter != (previous + 1) % 16:
-            return "counter"
+        data = bytes(data)
+        decoded = f.decode(data)
+        c = decoded[f"{f.name}_Counter"].raw_value
+        timeout = 3 * f.cycle_time / 1000 - 1e-9
+        s = self.seq.setdefault(ident, dict(last=None, seen={}, cand=None, resync=None, conflict=None,
+                                            ok_t=None, recent=deque(maxlen=16)))
+        known = data in s["recent"]
+        if not known:
+            s["recent"].append(data)
+        after = lambda t0: t0 is None or t - t0 >= timeout          # noqa: E731  (a timeout has passed)
+        ahead = lambda c0: c0 is not None and 1 <= (c - c0) % 16 <= self.MAX_DELTA   # noqa: E731
+
+        def head(counter):              # the frames of the MaxDelta counter values behind the head stay
+            s["last"] = counter
+            s["seen"] = {k: v for k, v in s["seen"].items() if (counter - k) % 16 <= self.MAX_DELTA}
+            s["seen"][counter] = data
+
+        if s["conflict"] is not None and not after(s["conflict"]):
+            if c in s["seen"] and s["seen"][c] != data:
+                s["conflict"] = t
+                return "conflict"
+            if c not in s["seen"] and ahead(s["last"]):
+                head(c)
+            return "held"
+        if s["conflict"] is not None:
+            s["conflict"] = s["ok_t"] = None
+        if after(s["ok_t"]):
+            if known:
+                return "repeated"
+            s["seen"], s["cand"] = {}, None
+            reason = "initial"
+        elif ahead(s["last"]):
+            reason, s["cand"] = "ok", None
+        elif c in s["seen"]:
+            if s["seen"][c] == data:
+                return "repeated"
+            s["conflict"], s["ok_t"], s["cand"] = t, None, None
+            return "conflict"
+        elif ahead(s["cand"]):
+            if not after(s["resync"]):
+                s["conflict"], s["ok_t"], s["cand"] = t, None, None
+                return "conflict"
+            s["resync"], s["cand"], s["seen"] = t, None, {}
+            reason = "resync"
+        else:
+            s["cand"] = c
+            return "wrong_sequence"
+        head(c)
         if any(not (d.signal.min <= d.phys_value <= d.signal.max) for d in decoded.values()):
             return "range"
-        return None
+        s["ok_t"] = t
+        return reason
 
 
 def _feed(monitor, oracle, ident, data, t, extended=False):
     """One frame through both; they must agree.  Returns the reason (None = accepted)."""
-    got = monitor.update(ident, data, t, is_extended_id=extended)
-    want = oracle.reason(ident, data, extended)
-    actual = None if got is not None else monitor.last_reject[1]
+    got = monitor.check(ident, data, t, is_extended_id=extended)
+    want = oracle.reason(ident, data, t, extended)
+    actual = "ok" if got.reason == "ok_some_lost" else got.reason    # the oracle does not count losses
     assert actual == want, (hex(ident), bytes(data).hex(), actual, want)
-    return actual
+    assert got.accepted == (want in ("ok", "initial", "resync"))
+    return None if got.accepted else actual
 
 
 def _valid_stream(rng, n):
@@ -98,9 +147,10 @@ def test_random_frames_any_id_any_dlc(frames, receiver):
     assert sum(reasons.values()) == n
     total_rejects = monitor.reject_total() + monitor.unknown_id_count
     accepted = sum(monitor.accepted(name) for name in monitor.message_names)
-    assert accepted == reasons.get(None, 0) and accepted + total_rejects == n
+    repeated = monitor.counts()["repeated"]
+    assert accepted == reasons.get(None, 0) and accepted + total_rejects + repeated == n
     # random data almost never passes: CRC failures dominate the known-ID, full-length frames
-    assert reasons["crc"] > 0.9 * (reasons["crc"] + reasons.get("counter", 0)
+    assert reasons["crc"] > 0.9 * (reasons["crc"] + reasons.get("wrong_sequence", 0)
                                    + reasons.get("range", 0) + reasons.get(None, 0))
     assert reasons["unknown_id"] > 0 and reasons["dlc"] > 0
 
@@ -189,20 +239,27 @@ def test_frame_copied_to_any_other_id_fails_crc():
 
 def test_mutated_valid_stream_matches_the_oracle(frames):
     """Genuine traffic with bit flips, lost frames, replays and frames copied to other
-    IDs: every outcome matches the oracle, and no frame with one or two flipped bits or
-    a foreign ID is ever accepted.  CRC-8 J1850 over 80 bits has Hamming distance 3, so
-    a 3-bit error can pass (then it must also fit the counter and the ranges): those
-    are counted and bounded by the 8-bit check's 1/256."""
+    IDs, each message on its own DBC cycle: every outcome matches the oracle, no frame with
+    one or two flipped bits or a foreign ID is ever accepted, and no genuine frame is
+    rejected for its counter (losses are within MaxDelta or re-initialise after a timeout,
+    replays are repeats).  CRC-8 J1850 over 80 bits has Hamming distance 3, so a 3-bit error
+    can pass (then it must also fit the counter and the ranges): those are counted and
+    bounded by the 8-bit check's 1/256."""
     rng = np.random.default_rng(5)
     stream = _valid_stream(rng, 6000)
     genuine = {(f.arbitration_id, f.data) for f in stream}
     ids = sorted(frames)
+    cycle_s = {i: f.cycle_time / 1000 for i, f in frames.items()}
+    sent = dict.fromkeys(ids, 0)
     monitor, oracle = MessageMonitor(None), Oracle(frames, None)
     counts = {"flip": 0, "drop": 0, "replay": 0, "copy": 0}
-    undetected_3bit = 0
+    undetected_3bit = genuine_rejected = replays_of_accepted = 0
+    accepted_frames = set()
     previous = None
-    for k, f in enumerate(stream):
+    for f in stream:
         ident, data = f.arbitration_id, bytearray(f.data)
+        t = sent[ident] * cycle_s[ident]                # the sender's own clock
+        sent[ident] += 1
         flips = 0
         u = rng.random()
         if u < 0.15:
@@ -214,18 +271,45 @@ def test_mutated_valid_stream_matches_the_oracle(frames):
             counts["drop"] += 1
             continue
         elif u < 0.25 and previous is not None:
-            ident, data = previous.arbitration_id, bytearray(previous.data)
+            (ident, t_prev), data = previous[:2], bytearray(previous[2].data)
+            t = t_prev + 1e-4                             # right behind the original
             counts["replay"] += 1
+            replays_of_accepted += (ident, bytes(data)) in accepted_frames
         elif u < 0.28:
             ident = int(rng.choice([i for i in ids if i != ident]))
             counts["copy"] += 1
-        r = _feed(monitor, oracle, ident, bytes(data), k * 1e-3)
+        r = _feed(monitor, oracle, ident, bytes(data), t)
         if r is None and (ident, bytes(data)) not in genuine:
             assert flips == 3, (hex(ident), bytes(data).hex(), flips)
             undetected_3bit += 1
-        previous = f
+        if bytes(data) == f.data and ident == f.arbitration_id and r is not None:
+            genuine_rejected += 1
+        if r is None:
+            accepted_frames.add((ident, bytes(data)))
+        previous = (f.arbitration_id, t, f)
     assert min(counts.values()) > 100
     assert undetected_3bit <= stats.binom.ppf(1 - 1e-6, counts["flip"] // 3 + 1, 1 / 256)
     rejects = {r: sum(monitor.rejects(n)[r] for n in monitor.message_names)
-               for r in ("crc", "counter", "range", "dlc")}
-    assert rejects["crc"] > 0 and rejects["counter"] > 0 and rejects["dlc"] == 0
+               for r in ("crc", "wrong_sequence", "conflict", "range", "dlc")}
+    assert rejects["crc"] > 0 and rejects["dlc"] == 0
+    # a forged frame that slipped through the CRC can cost the next genuine one or two frames
+    assert genuine_rejected <= 2 * undetected_3bit, (genuine_rejected, undetected_3bit, rejects)
+    c = monitor.counts()
+    # a replay of a frame already accepted is a repeat (not an error), every one of them
+    assert c["repeated"] == replays_of_accepted > 100 and c["lost"] > 0
+
+
+def test_strict_counter_baseline_rejects_what_the_tolerance_accepts():
+    """The same lossy stream through MaxDelta = 1 (the old rule: exactly +1) rejects good
+    frames after every loss; the default window rejects none (it must differ)."""
+    rng = np.random.default_rng(11)
+    packer = Packer("PLANT")
+    frames_ = [packer.pack("PLANT_MEASUREMENTS", ModuleTemp=25.0 + 0.01 * k, InletAirTemp=25.0, CellCurrent=1.0)
+               for k in range(3000)]
+    kept = [(k * 0.1, f) for k, f in enumerate(frames_) if rng.random() >= 0.2]
+    strict, tolerant = MessageMonitor("ECU", max_delta=1), MessageMonitor("ECU")
+    for t, f in kept:
+        strict.update(f.arbitration_id, f.data, t)
+        tolerant.update(f.arbitration_id, f.data, t)
+    assert tolerant.reject_total() == 0 and tolerant.accepted("PLANT_MEASUREMENTS") == len(kept)
+    assert strict.rejects("PLANT_MEASUREMENTS")["wrong_sequence"] > 0.1 * len(kept)

@@ -19,7 +19,7 @@ import pytest
 from crccheck.crc import Crc8SaeJ1850
 
 import dbc
-from dbc import CodecError, MessageMonitor, Packer, check_log, e2e_crc, load_database
+from dbc import CodecError, E2EStatus, MessageMonitor, Packer, check_log, e2e_crc, load_database
 
 DBC_PATH = Path(dbc.__file__).with_name("btms.dbc")
 
@@ -287,29 +287,33 @@ def test_monitor_accepts_in_sequence_and_wraps_counter():
     assert mon.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == pytest.approx(20.39)
 
 
-def test_stalled_counter_rejected_and_values_kept():
+def test_same_counter_other_value_is_a_conflict_and_values_kept():
+    """A second frame with the counter just accepted but another value is not a repeat: it
+    is a second sender.  Rejected as ``conflict``, the message invalid at once, and the
+    conflicting frame, sent again after the hold, is a repeat, never a restart."""
     pack, mon = _plant_stream(), MessageMonitor("ECU")
     f = pack(30.0)
     assert mon.update(f.arbitration_id, f.data, 0.0)["ModuleTemp"] == 30.0
     stalled = pack(99.0, counter=0)                    # same counter again, new value
     for k in range(3):
         assert mon.update(stalled.arbitration_id, stalled.data, 0.1 + k) is None
-    assert mon.rejects("PLANT_MEASUREMENTS")["counter"] == 3
+    counts = mon.counts("PLANT_MEASUREMENTS")
+    assert (counts["conflict"], counts["repeated"], mon.reject_total()) == (1, 2, 1)
     assert mon.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == 30.0
-    assert mon.last_valid_timestamp("PLANT_MEASUREMENTS") == 0.0
-    assert mon.last_reject == ("PLANT_MEASUREMENTS", "counter")
+    assert mon.last_valid_timestamp("PLANT_MEASUREMENTS") is None
+    assert mon.last_reject == ("PLANT_MEASUREMENTS", "conflict")
 
 
-def test_skipped_counter_rejected_then_resynchronised():
+def test_skipped_counter_within_max_delta_accepted_and_counted_lost():
     pack, mon = _plant_stream(), MessageMonitor("ECU")
     f0 = pack(30.0)                                    # counter 0
     pack(31.0)                                         # counter 1: lost on the bus
     f2, f3 = pack(32.0), pack(33.0)                    # counters 2, 3
     assert mon.update(f0.arbitration_id, f0.data, 0.0) is not None
-    assert mon.update(f2.arbitration_id, f2.data, 0.2) is None
-    assert mon.rejects("PLANT_MEASUREMENTS") == {"dlc": 0, "crc": 0, "counter": 1, "range": 0}
-    assert mon.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == 30.0
-    assert mon.update(f3.arbitration_id, f3.data, 0.3)["ModuleTemp"] == 33.0
+    r = mon.check(f2.arbitration_id, f2.data, 0.2)
+    assert (r.status, r.reason, r.lost, r.values["ModuleTemp"]) == (E2EStatus.OKSOMELOST, "ok_some_lost", 1, 32.0)
+    assert mon.reject_total() == 0 and mon.counts("PLANT_MEASUREMENTS")["lost"] == 1
+    assert mon.check(f3.arbitration_id, f3.data, 0.3).status is E2EStatus.OK
 
 
 def test_bad_crc_dlc_and_unknown_id_rejected():
@@ -322,7 +326,8 @@ def test_bad_crc_dlc_and_unknown_id_rejected():
     assert mon.update(0x7FF, f.data, 0.0) is None
     assert mon.update(f.arbitration_id, f.data, 0.0, is_extended_id=True) is None
     assert mon.update(0x100, f.data, 0.0) is None       # the ECU's own command: not for the ECU
-    assert mon.rejects("PLANT_MEASUREMENTS") == {"dlc": 1, "crc": 1, "counter": 0, "range": 0}
+    assert mon.rejects("PLANT_MEASUREMENTS") == {"dlc": 1, "crc": 1, "range": 0, "wrong_sequence": 0,
+                                                 "conflict": 0, "held": 0}
     assert mon.unknown_id_count == 3 and mon.latest("PLANT_MEASUREMENTS") is None
     assert mon.update(f.arbitration_id, f.data, 0.0) is not None  # the genuine frame still passes
 
@@ -496,9 +501,10 @@ def test_check_log_finds_injected_faults(tmp_path):
     assert not report.ok
     rejects = {n: {r: c for r, c in m.rejects.items() if c} for n, m in report.messages.items()}
     # frames 10 and 20 are PLANT_MEASUREMENTS; the corrupted frame is lost, so the next
-    # one skips a counter value; the replay repeats one: two counter rejects in all
-    assert {n: r for n, r in rejects.items() if r} == {
-        "PLANT_MEASUREMENTS": {"crc": 1, "counter": 2}}
-    assert report.messages["PLANT_MEASUREMENTS"].accepted == 60 - 2
+    # one skips a counter value (accepted, one lost); the replay is a repeat, not an error
+    assert {n: r for n, r in rejects.items() if r} == {"PLANT_MEASUREMENTS": {"crc": 1}}
+    meas = report.messages["PLANT_MEASUREMENTS"]
+    assert meas.accepted == 60 - 1 and (meas.counts["lost"], meas.counts["repeated"]) == (1, 1)
+    assert "PLANT_MEASUREMENTS: 1 frame(s) lost (counter gaps), 1 repeated" in report.problems()
     assert report.unknown_ids == {0x7E0: 1}
     assert any("0x7E0" in p for p in report.problems())
