@@ -386,7 +386,8 @@ class _State:
     candidate: int | None = None            # counter of the last WRONGSEQUENCE frame (resync candidate)
     resync_s: float | None = None           # bus time of the last resync
     conflict_s: float | None = None         # bus time of the last conflict seen (None = no conflict)
-    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=COUNTER_MODULO))
+    recent: dict = field(default_factory=dict)   # frame bytes -> bus time last seen (authentic frames)
+    candidate_s: float | None = None
     status: E2EStatus = E2EStatus.NONEWDATA
     counts: dict = field(default_factory=lambda: {k: 0 for k in COUNT_KEYS})
 
@@ -416,7 +417,8 @@ class MessageMonitor(can.Listener):
       continuing it is accepted (a sender restarted within the timeout costs one frame);
     * after a timeout (last accepted frame ``timeout_cycles`` cycles old) the first authentic
       frame is accepted as INITIAL whatever its counter: a restarted sender counts from its
-      first frame.  A frame identical to a recent one stays REPEATED even then.
+      first frame.  A frame identical to one seen within the last timeout stays REPEATED
+      even then (a stuck frame never restarts a message).
     * an authentic, in-sequence frame with a value outside its DBC [min, max] is rejected
       (``range``) but keeps the sequence, so the next good frame is accepted.
 
@@ -545,14 +547,22 @@ class MessageMonitor(can.Listener):
             return "crc", 0, None
         counter = (data[spec.counter_byte] >> spec.counter_shift) & 0x0F
         hist = state.history
-        recent = state.recent               # authentic frames seen lately, conflicting ones too
-        known = data in recent
-        if not known:
-            recent.append(data)
+        # a frame seen within the last timeout (conflicting ones too) is never new data
+        recent = state.recent
+        seen_s = recent.pop(data, None)
+        known = seen_s is not None and not self._timed_out(state, seen_s, t)
+        recent[data] = t
+        if len(recent) > 2 * COUNTER_MODULO:
+            for d in [d for d, ts in recent.items() if self._timed_out(state, ts, t)]:
+                del recent[d]
+            while len(recent) > 2 * COUNTER_MODULO:
+                del recent[next(iter(recent))]
         if state.conflict_s is not None:
             if not self._timed_out(state, state.conflict_s, t):
                 # held: keep tracking the sequence so that a continuing second sender keeps
                 # the hold, but accept nothing
+                if known:
+                    return "repeated", 0, None
                 seen = hist.get(counter)
                 if seen is not None and seen != data:
                     state.conflict_s = t
@@ -578,12 +588,11 @@ class MessageMonitor(can.Listener):
             delta = (counter - state.last_counter) % COUNTER_MODULO
             if 1 <= delta <= self.max_delta:
                 reason, lost = ("ok", 0) if delta == 1 else ("ok_some_lost", delta - 1)
-                state.candidate = None
             elif counter in hist:
                 if hist[counter] == data:
                     return "repeated", 0, None
                 return self._enter_conflict(state, t, f"counter {counter} seen with other data")
-            elif state.candidate is not None and \
+            elif state.candidate is not None and not self._timed_out(state, state.candidate_s, t) and \
                     1 <= (counter - state.candidate) % COUNTER_MODULO <= self.max_delta:
                 if state.resync_s is not None and not self._timed_out(state, state.resync_s, t):
                     return self._enter_conflict(state, t, "two resynchronisations within a timeout")
@@ -593,7 +602,9 @@ class MessageMonitor(can.Listener):
                 reason = "resync"
                 self._event(t, state, "resync", f"counter {state.last_counter} -> {counter}")
             else:
-                state.candidate = counter
+                # kept for a timeout even while the head advances: a second sender's stream
+                # then resynchronises the receiver repeatedly, which is detected as a conflict
+                state.candidate, state.candidate_s = counter, t
                 return "wrong_sequence", 0, None
         self._remember(state, counter, data)
         values = msg.decode(data, decode_choices=False, scaling=True)

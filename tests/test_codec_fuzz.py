@@ -3,7 +3,6 @@ accepted exactly when an independent oracle (crccheck's CRC, canmatrix's decoder
 and the DBC's min/max, with the contract's counter rule) says it is valid."""
 from __future__ import annotations
 
-from collections import deque
 from pathlib import Path
 
 import canmatrix.formats
@@ -51,10 +50,10 @@ class Oracle:
         c = decoded[f"{f.name}_Counter"].raw_value
         timeout = 3 * f.cycle_time / 1000 - 1e-9
         s = self.seq.setdefault(ident, dict(last=None, seen={}, cand=None, resync=None, conflict=None,
-                                            ok_t=None, recent=deque(maxlen=16)))
-        known = data in s["recent"]
-        if not known:
-            s["recent"].append(data)
+                                            ok_t=None, recent={}))
+        seen_t = s["recent"].get(data)           # a frame seen within a timeout is no new data
+        known = seen_t is not None and t - seen_t < timeout
+        s["recent"][data] = t
         after = lambda t0: t0 is None or t - t0 >= timeout          # noqa: E731  (a timeout has passed)
         ahead = lambda c0: c0 is not None and 1 <= (c - c0) % 16 <= self.MAX_DELTA   # noqa: E731
 
@@ -64,6 +63,8 @@ class Oracle:
             s["seen"][counter] = data
 
         if s["conflict"] is not None and not after(s["conflict"]):
+            if known:
+                return "repeated"
             if c in s["seen"] and s["seen"][c] != data:
                 s["conflict"] = t
                 return "conflict"
@@ -78,20 +79,20 @@ class Oracle:
             s["seen"], s["cand"] = {}, None
             reason = "initial"
         elif ahead(s["last"]):
-            reason, s["cand"] = "ok", None
+            reason = "ok"
         elif c in s["seen"]:
             if s["seen"][c] == data:
                 return "repeated"
             s["conflict"], s["ok_t"], s["cand"] = t, None, None
             return "conflict"
-        elif ahead(s["cand"]):
+        elif s["cand"] is not None and not after(s["cand"][1]) and ahead(s["cand"][0]):
             if not after(s["resync"]):
                 s["conflict"], s["ok_t"], s["cand"] = t, None, None
                 return "conflict"
             s["resync"], s["cand"], s["seen"] = t, None, {}
             reason = "resync"
         else:
-            s["cand"] = c
+            s["cand"] = (c, t)
             return "wrong_sequence"
         head(c)
         if any(not (d.signal.min <= d.phys_value <= d.signal.max) for d in decoded.values()):

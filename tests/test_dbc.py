@@ -19,7 +19,7 @@ import pytest
 from crccheck.crc import Crc8SaeJ1850
 
 import dbc
-from dbc import CodecError, E2EStatus, MessageMonitor, Packer, check_log, e2e_crc, load_database
+from dbc import CodecError, E2EStatus, MessageMonitor, MessageState, Packer, check_log, e2e_crc, load_database
 
 DBC_PATH = Path(dbc.__file__).with_name("btms.dbc")
 
@@ -290,18 +290,23 @@ def test_monitor_accepts_in_sequence_and_wraps_counter():
 def test_same_counter_other_value_is_a_conflict_and_values_kept():
     """A second frame with the counter just accepted but another value is not a repeat: it
     is a second sender.  Rejected as ``conflict``, the message invalid at once, and the
-    conflicting frame, sent again after the hold, is a repeat, never a restart."""
+    conflicting frame sent again is a repeat; after a silence of more than a timeout it is
+    taken for a restarted sender."""
     pack, mon = _plant_stream(), MessageMonitor("ECU")
     f = pack(30.0)
     assert mon.update(f.arbitration_id, f.data, 0.0)["ModuleTemp"] == 30.0
     stalled = pack(99.0, counter=0)                    # same counter again, new value
     for k in range(3):
-        assert mon.update(stalled.arbitration_id, stalled.data, 0.1 + k) is None
+        assert mon.update(stalled.arbitration_id, stalled.data, 0.1 + 0.05 * k) is None
     counts = mon.counts("PLANT_MEASUREMENTS")
     assert (counts["conflict"], counts["repeated"], mon.reject_total()) == (1, 2, 1)
     assert mon.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == 30.0
     assert mon.last_valid_timestamp("PLANT_MEASUREMENTS") is None
     assert mon.last_reject == ("PLANT_MEASUREMENTS", "conflict")
+    assert mon.state("PLANT_MEASUREMENTS", 0.39) is MessageState.CONFLICT   # 3 cycles after the last conflict
+    assert mon.state("PLANT_MEASUREMENTS", 0.41) is MessageState.TIMEOUT
+    r = mon.check(stalled.arbitration_id, stalled.data, 1.2)
+    assert (r.status, r.values["ModuleTemp"]) == (E2EStatus.INITIAL, 99.0)
 
 
 def test_skipped_counter_within_max_delta_accepted_and_counted_lost():
