@@ -193,7 +193,7 @@ def _applied_fan_after(tap: BusTap, t0: float) -> list[float]:
     return [v["FanVelocityApplied"] for ts, v in tap.decoded("PLANT_STATUS") if ts > t0]
 
 
-def test_plant_rejects_bad_crc_stalled_counter_and_out_of_range_commands(tmp_path, rig):
+def test_plant_rejects_bad_crc_and_out_of_range_commands_and_ignores_a_replay(tmp_path, rig):
     """Corrupt ECU_FAN_COMMAND frames are rejected, counted by reason (PLANT_DIAG.CmdRejectCount)
     and never change the applied fan; the good command keeps being applied."""
     node, _ = _plant_alone(tmp_path, rig)
@@ -221,18 +221,20 @@ def test_plant_rejects_bad_crc_stalled_counter_and_out_of_range_commands(tmp_pat
     _wait_plant_time(node, 2.0)
     t_inject = time.time()
     send(20.0, corrupt_crc=True)                          # bad CRC (counter would be right)
-    send(20.0, counter_override=(counter - 1) % 16)       # stalled counter, CRC right
+    send(7.5, counter_override=(counter - 1) % 16)        # a replay of the last frame: a repeat, not an error
     send(0.0, raw_fan=200.0)                              # 200 m/s > DBC max 150 m/s
     _wait_plant_time(node, 3.0)
-    send(7.5)                                             # next good frame: accepted (resync)
+    send(7.5)                                             # next good frame: accepted (in sequence)
     _wait_plant_time(node, 4.0)
-    assert node.monitor.rejects("ECU_FAN_COMMAND") == {"dlc": 0, "crc": 1, "counter": 1, "range": 1}
+    assert node.monitor.rejects("ECU_FAN_COMMAND") == {"dlc": 0, "crc": 1, "range": 1, "wrong_sequence": 0,
+                                                       "conflict": 0, "held": 0}
+    assert node.monitor.counts("ECU_FAN_COMMAND")["repeated"] == 1
     assert node.monitor.accepted("ECU_FAN_COMMAND") == 2
     fans = _applied_fan_after(rig.tap, t_inject)
     assert len(fans) >= 15 and all(f == pytest.approx(7.5) for f in fans)
     _wait_plant_time(node, 5.1)
     diag = [v["CmdRejectCount"] for _, v in rig.tap.decoded("PLANT_DIAG")]
-    assert diag[:2] == [0, 0] and diag[-1] == 3            # PLANT_DIAG once per plant second
+    assert diag[:2] == [0, 0] and diag[-1] == 2            # PLANT_DIAG once per plant second
 
 
 def test_plant_safe_fan_before_first_command_and_after_timeout(tmp_path, rig):
@@ -376,10 +378,11 @@ def test_ecu_rejects_corrupt_measurements_and_withholds_the_command(tmp_path, ri
     ts_cmd1, ts_cmd3 = cmd_frames[1][0], cmd_frames[2][0]
     assert any(v["MeasTimeoutActive"] == 1 for ts, v in status if ts_cmd1 < ts < ts_cmd3)   # step 2
     diag = [v for _, v in rig.tap.decoded("ECU_DIAG")]
-    # the sender's counter ran on under the corrupt frames, so the first good frame after them
-    # skips 14 counts and is rejected too (the receiver resynchronises on it)
-    assert diag[-1]["MeasRejectCount"] == 14
-    assert ecu.monitor.rejects("PLANT_MEASUREMENTS") == {"dlc": 0, "crc": 13, "counter": 1, "range": 0}
+    # the first good frame after them comes 1.4 s after the last one: the message had timed
+    # out, so it re-initialises the E2E state and is accepted whatever its counter
+    assert diag[-1]["MeasRejectCount"] == 13
+    assert ecu.monitor.rejects("PLANT_MEASUREMENTS") == {"dlc": 0, "crc": 13, "range": 0, "wrong_sequence": 0,
+                                                         "conflict": 0, "held": 0}
     row2 = [r for r in ecu.rows if r["step"] == 2]
     assert row2 and not row2[0]["meas_valid"]
     # at t = 1.5..1.7 s the measurement of t = 1.4 s is younger than 3 cycles and still used
