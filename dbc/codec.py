@@ -38,6 +38,8 @@ from pathlib import Path
 import can
 import cantools
 
+from btms_schema.errors import ContractError
+
 DEFAULT_DBC_PATH = Path(__file__).with_name("btms.dbc")
 TIMEOUT_CYCLES = 3
 COUNTER_MODULO = 16
@@ -47,8 +49,9 @@ _TIME_EPS_S = 1e-9      # float slack so that "exactly 3 cycles" is timed out de
 _TIME_EPS_ULPS = 8      # plus a few ulps: epoch timestamps (~1.7e9 s) resolve only ~0.24 us
 
 
-class CodecError(ValueError):
-    """A frame cannot be packed, or a DBC breaks the contract."""
+class CodecError(ContractError, ValueError):
+    """A frame cannot be packed, or a DBC breaks the contract (still a ValueError for
+    callers written before the BtmsError tree)."""
 
 
 # --------------------------------------------------------------------------- CRC

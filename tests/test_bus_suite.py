@@ -325,3 +325,147 @@ class TestBusContract:
         assert [round(m.data[0] | m.data[1] << 8) for m in got[:3]] == [0, 100, 200]   # PlantTime ms
         assert monitor.latest("PLANT_STATUS")["PlantTime"] == pytest.approx((n - 1) * 0.1)
         print(f"[{buses.interface}:{buses.channel}] {n} frames stamped over {(stamps[-1] - stamps[0]) * 1e3:.2f} ms")
+
+
+# ------------------------------------------------------------ receive paths of the nodes
+
+def _every_dbc_frame_and_foreign_ones():
+    """One frame of every DBC message (from its sender's packer) plus foreign traffic: an
+    unknown standard ID, the same IDs as 29-bit frames, and a babbling-node ID."""
+    db = load_database()
+    packers = {"PLANT": Packer("PLANT"), "ECU": Packer("ECU")}
+    frames = [packers[m.senders[0]].pack(m.name, **sample_values(m, 0)).to_message() for m in db.messages]
+    foreign = [can.Message(arbitration_id=0x7E0, data=bytes(8), is_extended_id=False),
+               can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False)]
+    foreign += [can.Message(arbitration_id=m.frame_id, data=bytes(8), is_extended_id=True) for m in db.messages]
+    return db, frames, foreign
+
+
+@pytest.mark.parametrize("buses", TRANSPORTS, indirect=True)
+class TestNodeReceivePath:
+    """``open_bus(cfg, node=...)``: a node's bus passes only the IDs the DBC addresses to it."""
+
+    def test_node_bus_receives_only_its_dbc_ids(self, buses):
+        from dbc.bus import can_filters_for, rx_stats
+        cfg = BusConfig(interface=buses.interface, channel=buses.channel)
+        db, frames, foreign = _every_dbc_frame_and_foreign_ones()
+        nodes = {n: open_bus(cfg, node=n) for n in ("PLANT", "ECU")}
+        try:
+            for msg in foreign + frames + foreign:
+                buses.plant.send(msg)
+            everything = recv_exactly(buses.ecu, 2 * len(foreign) + len(frames))  # the unfiltered tap
+            assert len(everything) == 2 * len(foreign) + len(frames)
+            for node, bus in nodes.items():
+                want = [(m.frame_id, m.name) for m in db.messages if node in m.receivers]
+                got = recv_exactly(bus, len(want))
+                assert [(g.arbitration_id, g.is_extended_id) for g in got] == [(i, False) for i, _ in want]
+                assert bus.recv(0.2) is None, f"{node} received a frame not addressed to it"
+                assert {f["can_id"] for f in can_filters_for(node)} == {i for i, _ in want}
+                st = rx_stats(bus)
+                if buses.interface == "socketcan":
+                    # the filters are in the kernel; the buffer as large as the kernel grants
+                    assert st.kernel_filter and st.dropped == 0
+                    print(f"\n{node}: {st.as_dict()}")
+                else:
+                    assert (st.kernel_filter, st.dropped) == (False, None)
+        finally:
+            for bus in nodes.values():
+                bus.shutdown()
+
+
+def test_open_bus_for_an_unknown_node_names_the_nodes():
+    from btms_schema.errors import ContractError
+    with pytest.raises(ContractError, match=r"'GATEWAY' receives no message in the DBC \(allowed: ECU, PLANT\)"):
+        open_bus(BusConfig(interface="virtual", channel=f"x-{uuid.uuid4().hex[:8]}"), node="GATEWAY")
+
+
+def test_socket_drops_counts_what_a_full_receive_queue_lost():
+    """The drop counter rx_stats reads (SO_MEMINFO sk_drops, what SO_RXQ_OVFL reports), checked
+    on a loopback UDP socket (the same kernel counter; no CAN needed): received + dropped ==
+    sent, with a buffer small enough to overflow."""
+    import socket as so
+
+    from dbc.bus import socket_drops
+    rx = so.socket(so.AF_INET, so.SOCK_DGRAM)
+    tx = so.socket(so.AF_INET, so.SOCK_DGRAM)
+    try:
+        rx.setsockopt(so.SOL_SOCKET, so.SO_RCVBUF, 4096)
+        rx.bind(("127.0.0.1", 0))
+        if socket_drops(rx) is None:
+            pytest.skip("kernel without SO_MEMINFO")
+        assert socket_drops(rx) == 0
+        n = 2000
+        for k in range(n):
+            tx.sendto(k.to_bytes(4, "little") * 4, rx.getsockname())
+        rx.setblocking(False)
+        received = 0
+        while True:
+            try:
+                rx.recv(64)
+            except BlockingIOError:
+                break
+            received += 1
+        dropped = socket_drops(rx)
+        assert 0 < received < n and received + dropped == n
+    finally:
+        rx.close()
+        tx.close()
+
+
+@pytest.mark.vcan
+def test_vcan_flood_of_foreign_ids_costs_a_filtered_node_nothing():
+    """The babbling node of issue 13 on vcan0: 5000 foreign frames sent back to back
+    while the ECU's socket is not read.  Its kernel filters keep them out of its queue: every
+    genuine frame sent among them is there, none dropped.  An unfiltered socket with the
+    default buffer, in the same flood, drops frames (the baseline that must differ)."""
+    from dbc.bus import rx_stats
+    cfg = BusConfig(interface="socketcan", channel="vcan0")
+    try:
+        sender, ecu = open_bus(cfg), open_bus(cfg, node="ECU")
+        unfiltered = open_bus(cfg, rcvbuf_bytes=4096)
+    except BusUnavailable as exc:
+        pytest.fail(f"{exc} (run inside the VM: launch_scripts/vm/pytest-vcan)", pytrace=False)
+    try:
+        packer = Packer("PLANT")
+        genuine = 0
+        for k in range(5000):
+            sender.send(can.Message(arbitration_id=0x7E0 - (k % 64), data=k.to_bytes(8, "little"),
+                                    is_extended_id=False), timeout=1.0)
+            if k % 100 == 0:
+                sender.send(plant_status(packer, k / 1000), timeout=1.0)
+                genuine += 1
+        got = []
+        while (msg := ecu.recv(0.5)) is not None:
+            got.append(msg)
+        monitor = MessageMonitor("ECU")
+        assert len(got) == genuine and all(monitor.update_from_message(m) is not None for m in got)
+        st, base = rx_stats(ecu), rx_stats(unfiltered)
+        print(f"\nfiltered ECU: {st.as_dict()}; unfiltered 4 kB socket: {base.as_dict()}")
+        assert st.kernel_filter and st.dropped == 0
+        assert not base.kernel_filter and base.dropped > 0
+    finally:
+        for bus in (sender, ecu, unfiltered):
+            bus.shutdown()
+
+
+@pytest.mark.vcan
+def test_vcan_node_receive_buffer_is_enlarged():
+    import os
+    from pathlib import Path
+
+    from dbc.bus import NODE_RCVBUF_BYTES, rx_stats
+    cfg = BusConfig(interface="socketcan", channel="vcan0")
+    try:
+        plain, node = open_bus(cfg), open_bus(cfg, node="PLANT")
+    except BusUnavailable as exc:
+        pytest.fail(f"{exc} (run inside the VM: launch_scripts/vm/pytest-vcan)", pytrace=False)
+    try:
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+        granted = rx_stats(node).rcvbuf_bytes
+        # the kernel doubles a request; SO_RCVBUFFORCE (root) passes rmem_max, SO_RCVBUF is capped by it
+        expected = 2 * (NODE_RCVBUF_BYTES if os.geteuid() == 0 else min(NODE_RCVBUF_BYTES, rmem_max))
+        print(f"\nrcvbuf default {rx_stats(plain).rcvbuf_bytes} B, node {granted} B (rmem_max {rmem_max})")
+        assert granted == expected and granted > rx_stats(plain).rcvbuf_bytes
+    finally:
+        plain.shutdown()
+        node.shutdown()
