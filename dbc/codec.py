@@ -45,6 +45,7 @@ TIMEOUT_CYCLES = 3
 COUNTER_MODULO = 16
 COUNTER_SUFFIX = "_Counter"
 CRC_SUFFIX = "_CRC"
+_RECENT_MAX = 2 * COUNTER_MODULO   # distinct frames remembered per message (within a timeout)
 _TIME_EPS_S = 1e-9      # float slack so that "exactly 3 cycles" is timed out deterministically,
 _TIME_EPS_ULPS = 8      # plus a few ulps: epoch timestamps (~1.7e9 s) resolve only ~0.24 us
 
@@ -554,12 +555,13 @@ class MessageMonitor(can.Listener):
         recent = state.recent
         seen_s = recent.pop(data, None)
         known = seen_s is not None and not self._timed_out(state, seen_s, t)
-        recent[data] = t
-        if len(recent) > 2 * COUNTER_MODULO:
-            for d in [d for d, ts in recent.items() if self._timed_out(state, ts, t)]:
-                del recent[d]
-            while len(recent) > 2 * COUNTER_MODULO:
-                del recent[next(iter(recent))]
+        recent[data] = t                    # re-inserted: the dict stays ordered oldest first
+        while len(recent) > 1:
+            oldest = next(iter(recent))
+            if len(recent) > _RECENT_MAX or self._timed_out(state, recent[oldest], t):
+                del recent[oldest]
+            else:
+                break
         if state.conflict_s is not None:
             if not self._timed_out(state, state.conflict_s, t):
                 # held: keep tracking the sequence so that a continuing second sender keeps
