@@ -69,3 +69,16 @@ def pct_ms(values, q: float) -> float:
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q) * 1e3) if a.size else math.nan
+
+
+def receive_report(monitor, bus=None) -> dict:
+    """What a node's receive path saw, for its summary JSON and the test verdicts: every E2E
+    counter per message (``MessageMonitor.counts``), their sums (with unknown IDs and ignored
+    error/remote frames) and the bus's kernel receive path (``dbc.bus.rx_stats``:
+    kernel filter on, buffer granted, frames dropped on a full queue; None off socketcan).
+    Frames the kernel dropped also appear as counter gaps (``lost``): the two overlap.
+    The monitor's events are left for the node to drain and log as they come."""
+    from dbc.bus import rx_stats
+    return {"messages": {name: monitor.counts(name) for name in monitor.message_names},
+            "totals": monitor.counts(),
+            "rx": None if bus is None else rx_stats(bus).as_dict()}

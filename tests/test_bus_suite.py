@@ -469,3 +469,33 @@ def test_vcan_node_receive_buffer_is_enlarged():
     finally:
         plain.shutdown()
         node.shutdown()
+
+
+def test_receive_report_of_a_filtered_node_sees_no_flood():
+    """A babbling node on foreign IDs among genuine plant frames (virtual bus): the ECU's node
+    bus never hands the flood to its monitor (unknown_id 0), an unfiltered bus does, and both
+    account for every genuine frame."""
+    from dbc.node_runtime import receive_report
+    cfg = BusConfig(interface="virtual", channel=f"flood-{uuid.uuid4().hex[:8]}")
+    sender, node, tap = open_bus(cfg), open_bus(cfg, node="ECU"), open_bus(cfg)
+    try:
+        packer = Packer("PLANT")
+        for k in range(2000):
+            sender.send(can.Message(arbitration_id=0x7FF - (k % 50), data=bytes(8), is_extended_id=False))
+            if k % 20 == 0:
+                sender.send(plant_status(packer, k / 200))
+        reports = []
+        for bus in (node, tap):
+            monitor = MessageMonitor("ECU")
+            while (msg := bus.recv(0.05)) is not None:
+                monitor.update_from_message(msg)
+            reports.append(receive_report(monitor, bus))
+        filtered, unfiltered = reports
+        assert filtered["messages"]["PLANT_STATUS"]["ok"] + filtered["messages"]["PLANT_STATUS"]["initial"] == 100
+        assert unfiltered["totals"]["ok"] + unfiltered["totals"]["initial"] == 100
+        assert (filtered["totals"]["unknown_id"], unfiltered["totals"]["unknown_id"]) == (0, 2000)
+        assert filtered["rx"] == {"interface": "VirtualBus", "kernel_filter": False, "rcvbuf_bytes": None,
+                                  "dropped": None}
+    finally:
+        for bus in (sender, node, tap):
+            bus.shutdown()
