@@ -134,7 +134,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     f = replace(scn.file, rig=rig)
     app = build_application(f, trip_csv)
     recorder = _Recorder(rig, out / "bus.log")
-    buses = [open_bus(rig) for _ in range(2)]
+    buses = [open_bus(rig, node="PLANT"), open_bus(rig, node="ECU")]
     ecu = EcuNode(buses[1], app, platform=scn.platform, realtime_factor=rig.realtime_factor,
                   timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
                   rt_priority=_ecu_priority(rt_priority))

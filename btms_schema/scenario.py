@@ -49,6 +49,9 @@ class RigConfig:
                                   doc="plant/ECU clock speed-up, the same in both processes")
     command_timeout_cycles: float = spec(3.0, range=(1.0, 100.0),
                                          doc="a frame older than this many cycle times is invalid")
+    receive_buffer_bytes: int = spec(1 << 20, range=(4096, 1 << 30),
+                                     doc="socket receive buffer of a node's bus (SocketCAN; the kernel "
+                                         "doubles it, without root caps it at net.core.rmem_max)")
     command_period_s: float | None = spec(None, range=(0.0, MAX_COMMAND_PERIOD_S), open_range=(True, False),
                                           doc="ECU_FAN_COMMAND period = the controller's sample time "
                                               "(default: phev 1 s, ev 40 s)")

@@ -132,3 +132,16 @@ def write_json(path: Path, obj) -> None:
     import json
 
     path.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False, default=str) + "\n")
+
+
+def receive_report(monitor, bus=None) -> dict:
+    """What a node's receive path saw, for its summary JSON and the test verdicts: every E2E
+    counter per message (``MessageMonitor.counts``), their sums (with unknown IDs and ignored
+    error/remote frames) and the bus's kernel receive path (``dbc.bus.rx_stats``:
+    kernel filter on, buffer granted, frames dropped on a full queue; None off socketcan).
+    Frames the kernel dropped also appear as counter gaps (``lost``): the two overlap.
+    The monitor's events are left for the node to drain and log as they come."""
+    from dbc.bus import rx_stats
+    return {"messages": {name: monitor.counts(name) for name in monitor.message_names},
+            "totals": monitor.counts(),
+            "rx": None if bus is None else rx_stats(bus).as_dict()}

@@ -345,7 +345,7 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     try:
         scn = load_scenario_file(args.scenario)
         app = build_application(scn, args.trip_prediction)
-        bus = open_bus(scn.rig)
+        bus = open_bus(scn.rig, node="ECU")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -353,7 +353,7 @@ def main(argv=None, prog: str = "btms plant") -> int:
     try:
         scn = load_scenario_file(args.scenario)
         plant_config(scn)                    # the plant's section, before the bus is touched
-        bus = open_bus(scn.rig)
+        bus = open_bus(scn.rig, node="PLANT")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
