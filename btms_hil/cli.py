@@ -79,6 +79,12 @@ def cmd_demo(args) -> int:
     return demo_main(args.rest)
 
 
+def cmd_export_fmu(args) -> int:
+    from .export_fmu import main as export_fmu_main
+
+    return export_fmu_main(args.rest)
+
+
 def cmd_scenarios(args) -> int:
     from .scenario import load_scenario, packaged_scenarios
 
@@ -102,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("ecu", cmd_ecu, "the ECU process alone"),
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
-            ("demo", cmd_demo, "the short HIL demo on the embedded defaults")):
+            ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
+            ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=func)
@@ -113,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
-               "identify": cmd_identify, "demo": cmd_demo}
+               "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu}
 
 
 def main(argv=None) -> int:

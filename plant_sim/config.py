@@ -10,8 +10,9 @@ from btms_schema import spec
 class PlantConfig:
     """``plant:`` section of a scenario."""
 
-    model: str = spec("high_fidelity", choices=("high_fidelity", "autonomie", "ev"),
-                      doc="PHEV module model (high_fidelity, autonomie) or the RAV4 EV pack (ev)")
+    model: str = spec("high_fidelity", choices=("high_fidelity", "autonomie", "ev", "fmu"),
+                      doc="PHEV module model (high_fidelity, autonomie), the RAV4 EV pack (ev) or a "
+                          "third-party FMI 2.0 co-simulation FMU of the PHEV module (fmu, see fmu_*)")
     cabin_temp_c: float = spec(25.0, range=(-30.0, 50.0), doc="inlet (cabin) air temperature")
     ambient_temp_c: float = spec(25.0, range=(-30.0, 50.0), doc="ambient temperature (EV pack surroundings)")
     initial_temp_c: float = spec(25.0, range=(-30.0, 60.0), doc="initial module temperature")
@@ -28,8 +29,20 @@ class PlantConfig:
     tempering_max_w: float = spec(5000.0, range=(0.0, 20000.0), doc="EV tempering actuator limit")
     resistance_factor: float = spec(1.0, range=(0.5, 4.0),
                                     doc="cell resistance multiplier (2.0 = end of life by the power-fade criterion)")
+    # model: fmu (plant_sim.fmu_plant): the FMU and which of its variables play which role
+    fmu_path: str = spec("", doc="FMI 2.0 co-simulation FMU (model: fmu), relative to the scenario file")
+    fmu_map: dict = spec(default_factory=dict,
+                         doc="role -> FMU variable name; roles: fan_velocity_mps, inlet_temp_c, current_a, "
+                             "module_temp_c, soc (default: the names of a btms export-fmu FMU)")
+    fmu_start: dict = spec(default_factory=dict, doc="FMU variable name -> start value (e.g. use_cycle: false)")
 
     def check(self) -> None:
+        if self.model == "fmu":
+            from .fmu_plant import check_fmu_config
+
+            check_fmu_config(self)
+        elif self.fmu_path or self.fmu_map or self.fmu_start:
+            raise ValueError(f"fmu_path / fmu_map / fmu_start need model: fmu (model is {self.model})")
         if self.model != "ev" and not 0.2 <= self.initial_soc <= 0.9:
             raise ValueError(f"initial_soc = {self.initial_soc} is out of range for the Prius Plug-in "
                              f"(allowed: 0.2 .. 0.9, the powertrain's SOC window)")

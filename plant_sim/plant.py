@@ -94,16 +94,19 @@ class PhevPlant:
         k = _zoh_index(time_s, len(self._current))
         return self._current[k] if k >= 0 else 0.0
 
-    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0) -> None:
-        """Advance ``dt_s`` with the fan command held; the actuator clips it to [0, fan_max]."""
+    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0, *,
+             current_a: float | None = None, inlet_temp_c: float | None = None) -> None:
+        """Advance ``dt_s`` with the fan command held; the actuator clips it to [0, fan_max].
+        ``current_a`` / ``inlet_temp_c`` replace the drive cycle's current and the cabin
+        temperature for this step (the FMU export's inputs, plant_sim.fmu_slave)."""
         v = min(max(float(fan_velocity_mps), 0.0), self.cfg.fan_max_mps)
         if not math.isfinite(v):
             raise ValueError(f"fan velocity command {fan_velocity_mps!r} is not finite")
         self.fan_velocity_mps = v
-        i = self.current_at(self.time_s)
+        i = self.current_at(self.time_s) if current_a is None else float(current_a)
         soc = min(max(self.soc, 0.0), 1.0)
         r = self.cell.resistance_ohm(soc, self.temp_c, i) * self.cfg.resistance_factor
-        tin = self.cfg.cabin_temp_c
+        tin = self.cfg.cabin_temp_c if inlet_temp_c is None else float(inlet_temp_c)
         flows = self.thermal.heat_flows(self.temp_c, i, tin, v, r)
         self.temp_c = self.thermal.advance(self.temp_c, dt_s, tin, flows)
         self.soc -= i * dt_s / self._q_as
@@ -148,10 +151,13 @@ class EvPlantAdapter:
         k = _zoh_index(time_s, len(self._traction))
         return self._traction[k] if k >= 0 else 0.0
 
-    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0) -> None:
+    def step(self, dt_s: float, fan_velocity_mps: float = 0.0, tempering_power_w: float = 0.0, *,
+             traction_power_w: float | None = None) -> None:
+        """``traction_power_w`` replaces the drive cycle's load for this step (FMU input)."""
         p = min(max(float(tempering_power_w), 0.0), self.cfg.tempering_max_w)   # actuator limit
         self.tempering_power_w = p
-        res = self.ev.step(dt_s, p, self.traction_at(self.time_s))
+        load = self.traction_at(self.time_s) if traction_power_w is None else float(traction_power_w)
+        res = self.ev.step(dt_s, p, load)
         self._last_current = res.current_a
         self.time_s += dt_s
 
@@ -160,8 +166,13 @@ class EvPlantAdapter:
                                 self.ev.soc, 0.0, self.tempering_power_w)
 
 
-def build_plant(cfg: PlantConfig, cycle: DriveCycle):
-    """The plant of a scenario's ``plant:`` section on its drive cycle."""
+def build_plant(cfg: PlantConfig, cycle: DriveCycle, base_dir: str = "."):
+    """The plant of a scenario's ``plant:`` section on its drive cycle (``base_dir``: the
+    scenario's folder, which a relative ``fmu_path`` is relative to)."""
+    if cfg.model == "fmu":
+        from .fmu_plant import FmuPlant
+
+        return FmuPlant(cfg, cycle, base_dir)
     if cfg.model == "ev":
         return EvPlantAdapter(cfg, cycle)
     return PhevPlant(cfg, cycle)
