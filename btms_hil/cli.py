@@ -85,6 +85,12 @@ def cmd_export_fmu(args) -> int:
     return export_fmu_main(args.rest)
 
 
+def cmd_export_mdf(args) -> int:
+    from .export_mdf import main as export_mdf_main
+
+    return export_mdf_main(args.rest)
+
+
 def cmd_scenarios(args) -> int:
     from .scenario import load_scenario, packaged_scenarios
 
@@ -109,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
-            ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU")):
+            ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU"),
+            ("export-mdf", cmd_export_mdf, "a run's bus log decoded with the DBC into MF4 signals with units")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=func)
@@ -120,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
-               "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu}
+               "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu,
+               "export-mdf": cmd_export_mdf}
 
 
 def main(argv=None) -> int:

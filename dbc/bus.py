@@ -33,12 +33,19 @@ class BusConfig:
                                   doc="plant/ECU clock speed-up, the same in both processes")
     command_timeout_cycles: float = spec(3.0, range=(1.0, 100.0),
                                          doc="a frame older than this many cycle times is invalid")
+    bus_log: str = spec("bus.log", doc="bus recording in the run folder; the suffix picks the format: "
+                                       ".log (candump), .asc, .blf, .trc, .mf4 (dbc.buslog)")
 
     def check(self) -> None:
         valid = getattr(can, "VALID_INTERFACES", None) or can.interfaces.VALID_INTERFACES
         if self.interface not in valid:
             raise ValueError(f"rig.interface {self.interface!r} is not a python-can interface "
                              f"(choose one of: {', '.join(sorted(valid))})")
+        from .buslog import bus_log_problem
+
+        problem = bus_log_problem(self.bus_log)
+        if problem:
+            raise ValueError(f"bus_log: {problem}")
 
 
 def open_bus(cfg: BusConfig, **kwargs) -> can.BusABC:

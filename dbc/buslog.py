@@ -1,0 +1,169 @@
+"""Bus logs in the formats automotive tools read, chosen by the file's suffix.
+
+    .log   candump -L (can-utils; the default)     .asc  Vector ASCII
+    .blf   Vector binary logging format            .trc  PEAK trace
+    .mf4   ASAM MDF 4 bus logging (needs asammdf: pip install 'btms-hil[mdf]')
+
+:func:`open_bus_logger` returns a python-can listener (a ``can.Logger`` writer) for a
+``can.Notifier``; every frame is written with the scenario's channel name
+(``channel``, e.g. ``vcan0``) whatever the bus it came from is called, so a run on
+a private in-process ``virtual`` channel logs the same channel as one on SocketCAN
+(ASC, BLF, TRC and MF4 store the channel as a number - python-can takes the name's
+trailing digits, so ``vcan0`` is channel 0 and a name ending in ``...6900`` overflows
+MF4's uint8).  :func:`export_mdf` decodes a log with the DBC into MF4 signals with
+their units (asammdf's bus-logging extraction).
+
+It lives in ``dbc/`` (the CAN contract layer) because the plant and the ECU node
+write bus logs too (``--bus-log``) and may import only ``dbc``; asammdf is imported
+only for ``.mf4`` and :func:`export_mdf`.
+"""
+from __future__ import annotations
+
+import copy
+import tempfile
+from pathlib import Path
+
+import can
+
+from btms_schema import ConfigError
+
+from .codec import DEFAULT_DBC_PATH
+
+#: suffix -> format, the formats :func:`open_bus_logger` writes (python-can's writers)
+FORMATS = {".log": "candump -L (can-utils)", ".asc": "Vector ASC", ".blf": "Vector BLF",
+           ".trc": "PEAK TRC", ".mf4": "ASAM MDF 4 (asammdf)"}
+DEFAULT_SUFFIX = ".log"
+
+
+def bus_log_problem(path: str | Path) -> str | None:
+    """What is wrong with a log file name (unknown suffix, .mf4 without asammdf), or None."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        return f"{str(path)!r} has no known log suffix (allowed: {', '.join(FORMATS)})"
+    if suffix == ".mf4" and not _has_asammdf():
+        return (f"{str(path)!r}: .mf4 needs asammdf (pip install 'btms-hil[mdf]'; allowed without it: "
+                f"{', '.join(s for s in FORMATS if s != '.mf4')})")
+    return None
+
+
+def check_bus_log_path(path: str | Path, where: str = "bus_log") -> Path:
+    """The log path, or a ConfigError ``WHERE: problem (allowed: ...)`` before anything runs."""
+    path = Path(path)
+    problem = bus_log_problem(path)
+    if problem:
+        raise ConfigError(f"{where}: {problem}")
+    if not path.parent.is_dir():
+        raise ConfigError(f"{where}: folder {path.parent} does not exist")
+    return path
+
+
+def _has_asammdf() -> bool:
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _require_asammdf(where: str) -> None:
+    if not _has_asammdf():
+        raise ConfigError(f"{where}: needs asammdf (pip install 'btms-hil[mdf]')")
+
+
+class BusLogger(can.Listener):
+    """A python-can writer that stamps every frame with one channel name."""
+
+    def __init__(self, path: Path, channel: str | None):
+        self.path = path
+        self.channel = channel
+        self.writer = can.Logger(str(path))
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.channel is not None and msg.channel != self.channel:
+            msg = copy.copy(msg)            # other listeners of the notifier share the message
+            msg.channel = self.channel
+        self.writer.on_message_received(msg)
+        self.frames += 1
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+    def __enter__(self) -> "BusLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def open_bus_logger(path: str | Path, channel: str | None = "vcan0", *, where: str = "bus_log") -> BusLogger:
+    """A listener writing ``path`` in the format of its suffix (see :data:`FORMATS`).
+
+    ``channel``: the channel name written with every frame (the scenario's
+    ``rig.channel``); None keeps each message's own."""
+    return BusLogger(check_bus_log_path(path, where), channel)
+
+
+def find_bus_log(run: str | Path) -> Path:
+    """``run`` itself if it is a log file, else the run folder's ``bus.<suffix>``."""
+    run = Path(run)
+    if run.is_file():
+        return run
+    if run.is_dir():
+        logs = [run / f"bus{s}" for s in FORMATS if (run / f"bus{s}").is_file()]
+        if len(logs) == 1:
+            return logs[0]
+        if logs:
+            raise ConfigError(f"{run}: several bus logs ({', '.join(p.name for p in logs)}); name one")
+        raise ConfigError(f"{run}: no bus log (allowed: {', '.join('bus' + s for s in FORMATS)})")
+    raise ConfigError(f"{run}: no such run folder or log file")
+
+
+def _start_mf4_at(writer, timestamp: float) -> None:
+    """Start a python-can MF4Writer's measurement at the log's first frame instead of at
+    the writer's creation (a log converted later would otherwise get negative times).
+    python-can has no public setter; without these attributes the times stay absolute-correct."""
+    from datetime import datetime, timezone
+
+    if hasattr(writer, "_start_time") and hasattr(writer, "_mdf"):
+        start = datetime.fromtimestamp(timestamp, timezone.utc)
+        writer._mdf.header.start_time = start
+        writer._start_time = writer.last_timestamp = start.timestamp()
+
+
+def export_mdf(run: str | Path, out: str | Path, dbc: str | Path | None = None,
+               channel: str = "vcan0") -> dict:
+    """Decode the run's bus log with the DBC into ``out`` (.mf4): one MF4 channel per
+    signal, with the DBC's units (``asammdf.MDF.extract_bus_logging``).  A non-MF4 log
+    is first copied frame by frame into a raw MF4 bus log on ``channel``.
+
+    Returns counts: frames read, signals written, and the raw bus log's frames."""
+    _require_asammdf("export-mdf")
+    from asammdf import MDF
+
+    log = find_bus_log(run)
+    out = Path(out)
+    if out.suffix.lower() != ".mf4":
+        raise ConfigError(f"{out}: the output file must end in .mf4")
+    dbc = Path(dbc) if dbc else DEFAULT_DBC_PATH
+    if not dbc.is_file():
+        raise ConfigError(f"{dbc}: no such DBC file")
+    with tempfile.TemporaryDirectory(prefix="btms_mdf_") as tmp:
+        raw = log
+        frames = None
+        if log.suffix.lower() != ".mf4":
+            raw = Path(tmp) / "bus.mf4"
+            frames = 0
+            with open_bus_logger(raw, channel) as writer:
+                for msg in can.LogReader(str(log)):
+                    if frames == 0:
+                        _start_mf4_at(writer.writer, msg.timestamp)
+                    writer.on_message_received(msg)
+                    frames += 1
+        with MDF(str(raw)) as mdf:
+            decoded = mdf.extract_bus_logging({"CAN": [(str(dbc), 0)]})   # bus channel 0: any
+            n_signals = sum(1 for g in decoded.groups for c in g.channels if c.name != "time")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            decoded.save(str(out), overwrite=True)
+            decoded.close()
+    return {"log": str(log), "out": str(out), "frames": frames, "signals": n_signals}
