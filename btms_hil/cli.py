@@ -91,6 +91,12 @@ def cmd_export_mdf(args) -> int:
     return export_mdf_main(args.rest)
 
 
+def cmd_campaign(args) -> int:
+    from .campaign import main as campaign_main
+
+    return campaign_main(args.rest)
+
+
 def cmd_scenarios(args) -> int:
     from .scenario import load_scenario, packaged_scenarios
 
@@ -116,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
             ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU"),
-            ("export-mdf", cmd_export_mdf, "a run's bus log decoded with the DBC into MF4 signals with units")):
+            ("export-mdf", cmd_export_mdf, "a run's bus log decoded with the DBC into MF4 signals with units"),
+            ("campaign", cmd_campaign, "a matrix of MIL runs on Dask, results in one Parquet table")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=func)
@@ -128,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
                "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu,
-               "export-mdf": cmd_export_mdf}
+               "export-mdf": cmd_export_mdf, "campaign": cmd_campaign}
 
 
 def main(argv=None) -> int:

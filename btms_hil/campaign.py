@@ -1,0 +1,331 @@
+"""``btms campaign CAMPAIGN.yaml``: a matrix of MIL runs on Dask, results in one Parquet table.
+
+    base: udds_rule_based            # packaged scenario name or YAML path (relative to this file)
+    matrix:                          # dotted keys into the base scenario; the product of the lists
+      cycle: [udds, us06]
+      controller.v_max_mps: [24, 50]
+    set: {duration_s: 600}           # optional: dotted keys applied to every run
+
+Every expanded scenario is validated (the scenario schema and the controller
+factory) before anything runs or is written; a bad key or value is one line
+``FILE: matrix.KEY: problem`` and exit status 2.  The runs go to Dask distributed:
+a LocalCluster with one single-threaded worker process per core by default
+(``--workers N``), or an existing cluster (``--scheduler ADDRESS``; see
+docs/campaigns.md for N hosts).  ``DIR/results.parquet`` gets one row per run -
+scenario hash, git commit, the matrix parameters (``param.KEY``), the MIL summary's
+outcome columns - rewritten after every finished run, so an interrupted campaign
+keeps its rows; a rerun skips the scenario hashes already in the table.  Each run's
+MIL folder is ``DIR/runs/<hash>/``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import itertools
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from btms_schema import ConfigError, from_mapping, load_yaml
+
+from .progress import Progress
+from .scenario import PACKAGED_DIR, Scenario, validate_controller
+
+CAMPAIGN_KEYS = ("name", "base", "matrix", "set")
+RESULTS = "results.parquet"
+
+
+def scenario_from_mapping(data: dict, where: str, base_dir: str | Path) -> Scenario:
+    """The project's scenario loader on a mapping: schema, then the controller factory.
+    (The one place a campaign validates a scenario; repoint it when the loader changes.)"""
+    scn = from_mapping(Scenario, data, where)
+    scn = replace(scn, source=where, base_dir=str(base_dir))
+    validate_controller(scn)
+    return scn
+
+
+@dataclass(frozen=True)
+class Run:
+    """One expanded scenario of the matrix."""
+
+    params: dict           # matrix key -> value of this run
+    data: dict             # the scenario mapping
+    scenario_hash: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.data.get('name', 'run')}-{self.scenario_hash[:10]}"
+
+
+@dataclass(frozen=True)
+class Campaign:
+    source: str
+    name: str
+    base_dir: str          # the base scenario's folder: its relative paths resolve there
+    keys: tuple
+    runs: tuple
+
+
+def scenario_hash(data: dict) -> str:
+    """SHA-256 of the scenario mapping in canonical JSON (key order and 24 vs 24.0 do not matter)."""
+    def norm(v):
+        if isinstance(v, dict):
+            return {str(k): norm(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [norm(x) for x in v]
+        if isinstance(v, bool) or v is None or isinstance(v, str):
+            return v
+        if isinstance(v, (int, float)):
+            return float(v)
+        return str(v)
+    return hashlib.sha256(json.dumps(norm(data), sort_keys=True).encode()).hexdigest()
+
+
+def _set_dotted(data: dict, key: str, value, where: str) -> None:
+    parts = key.split(".")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        nxt = node.get(part)
+        if nxt is None:
+            nxt = node[part] = {}
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{where}: '{'.'.join(parts[:i + 1])}' is {nxt!r}, not a section with keys")
+        node = nxt
+    node[parts[-1]] = copy.deepcopy(value)
+
+
+def _resolve_base(base, path: Path) -> Path:
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base: needs a scenario name or YAML path, got {base!r}")
+    p = Path(base)
+    if not p.is_absolute():
+        p = path.parent / p
+    if p.is_file():
+        return p
+    packaged = PACKAGED_DIR / f"{base}.yaml"
+    if not Path(base).suffix and packaged.is_file():
+        return packaged
+    names = sorted(q.stem for q in PACKAGED_DIR.glob("*.yaml") if not q.name.startswith("control_model"))
+    raise ConfigError(f"{path}: base: {base!r} is no scenario file (allowed: a YAML path or one of "
+                      f"{', '.join(names)})")
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    """Read and expand a campaign file; every run is validated, nothing is run or written."""
+    path = Path(path)
+    raw = load_yaml(path)
+    for key in raw:
+        if key not in CAMPAIGN_KEYS:
+            raise ConfigError(f"{path}: {key}: unknown key (allowed: {', '.join(CAMPAIGN_KEYS)})")
+    if "base" not in raw:
+        raise ConfigError(f"{path}: base: required key is missing (a scenario name or YAML path)")
+    base_path = _resolve_base(raw["base"], path)
+    base = load_yaml(base_path)
+    base_dir = base_path.resolve().parent
+    scenario_from_mapping(base, f"{path}: base ({base_path.name})", base_dir)
+
+    fixed = raw.get("set") or {}
+    matrix = raw.get("matrix")
+    for section, value in (("set", fixed), ("matrix", matrix)):
+        if not isinstance(value, dict) or (section == "matrix" and not value):
+            raise ConfigError(f"{path}: {section}: expected a mapping of dotted scenario keys"
+                              + (" to lists of values" if section == "matrix" else " to values")
+                              + f", got {value!r}")
+    for key, value in fixed.items():
+        data = copy.deepcopy(base)
+        _set_dotted(data, str(key), value, f"{path}: set.{key}")
+        _check(data, f"{path}: set.{key}", base_dir)
+        base = data
+    keys = tuple(str(k) for k in matrix)
+    for key in keys:
+        values = matrix[key]
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{path}: matrix.{key}: expected a non-empty list of values, got {values!r}")
+        if key in ("name",) or key.split(".")[0] in ("name",):
+            raise ConfigError(f"{path}: matrix.{key}: the run names are made by the campaign "
+                              f"(allowed: any other scenario key)")
+        for value in values:           # one key at a time: the error names the key at fault
+            data = copy.deepcopy(base)
+            _set_dotted(data, key, value, f"{path}: matrix.{key}")
+            _check(data, f"{path}: matrix.{key}: {value!r}", base_dir)
+    runs, seen = [], set()
+    for combo in itertools.product(*(matrix[k] for k in keys)):
+        data = copy.deepcopy(base)
+        params = dict(zip(keys, combo))
+        for key, value in params.items():
+            _set_dotted(data, key, value, f"{path}: matrix.{key}")
+        _check(data, f"{path}: matrix: combination {json.dumps(params)}", base_dir)
+        h = scenario_hash(data)
+        if h in seen:
+            raise ConfigError(f"{path}: matrix: combination {json.dumps(params)} repeats another run "
+                              f"(the lists must not hold the same value twice)")
+        seen.add(h)
+        runs.append(Run(params, data, h))
+    name = str(raw.get("name") or path.stem)
+    return Campaign(str(path), name, str(base_dir), keys, tuple(runs))
+
+
+def _check(data: dict, where: str, base_dir) -> None:
+    """Validate one expanded scenario; the error keeps only the schema's own key path."""
+    try:
+        scn = scenario_from_mapping(data, "scenario", base_dir)
+        _check_files(scn)
+    except ConfigError as exc:
+        msg = str(exc)
+        raise ConfigError(f"{where}: {msg.removeprefix('scenario: ').removeprefix('scenario.')}") from None
+
+
+def _check_files(scn: Scenario) -> None:
+    """What the schema cannot see and a run would fail on: the drive cycle and the
+    identified control-model file (both cheap to load)."""
+    from .mil import control_model_params, load_cycle
+
+    load_cycle(scn)
+    if scn.control_model:
+        if not scn.resolve(scn.control_model).is_file():
+            raise ConfigError(f"{scn.source}: control_model: {scn.resolve(scn.control_model)}: no such file")
+        control_model_params(scn)
+
+
+# ---------------------------------------------------------------- running
+
+def git_commit() -> str:
+    """The source tree's commit (``-dirty`` with local changes), or 'unknown' outside git."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def run_one(data: dict, base_dir: str, out_dir: str, scenario_name: str) -> dict:
+    """One campaign run in a worker: MIL on the scenario, the summary as a flat row."""
+    from .mil import run_mil
+
+    scn = scenario_from_mapping({**data, "name": scenario_name}, scenario_name, base_dir)
+    t0 = time.perf_counter()
+    res = run_mil(scn, out_dir, progress=False)
+    row = {k: v for k, v in res.summary.items() if isinstance(v, (int, float, str, bool))}
+    row["run_wall_s"] = time.perf_counter() - t0
+    row["worker_pid"] = os.getpid()
+    return row
+
+
+def _row(campaign: Campaign, run: Run, outcome: dict, commit: str) -> dict:
+    row = {"scenario_hash": run.scenario_hash, "commit": commit, "campaign": campaign.name, "run": run.name}
+    for key, value in run.params.items():
+        row[f"param.{key}"] = value if isinstance(value, (str, bool)) else float(value)
+    row.update({k: v for k, v in outcome.items() if k != "label"})
+    return row
+
+
+def read_results(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path).to_pylist()
+
+
+def write_results(path: Path, rows: list[dict]) -> None:
+    """The whole table, atomically (a reader never sees half a file)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def _client(scheduler: str | None, workers: int | None):
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise ConfigError("btms campaign: needs dask distributed and pyarrow "
+                          "(pip install 'btms-hil[campaign]')") from None
+    if scheduler:
+        return Client(scheduler, timeout=30), None
+    n = workers or os.cpu_count() or 1
+    # one single-threaded process per core: MIL is pure-Python/numpy and holds the GIL;
+    # loopback only, no dashboard (the rig's traffic stays on this host)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address=None, silence_logs=logging.CRITICAL)
+    return Client(cluster), cluster
+
+
+def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None = None,
+                 workers: int | None = None, progress: bool = True) -> dict:
+    """Run the campaign's missing rows; returns counts and the table path."""
+    out = Path(out)
+    table = out / RESULTS
+    rows = read_results(table)
+    done = {r["scenario_hash"] for r in rows}
+    todo = [r for r in campaign.runs if r.scenario_hash not in done]
+    stats = {"runs": len(campaign.runs), "skipped": len(campaign.runs) - len(todo), "ran": 0,
+             "table": str(table), "wall_s": 0.0}
+    if not todo:
+        return stats
+    out.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()
+    from dask.distributed import as_completed
+
+    t0 = time.perf_counter()
+    client, cluster = _client(scheduler, workers)
+    try:
+        stats["workers"] = len(client.scheduler_info()["workers"])
+        futures = {}
+        for run in todo:
+            fut = client.submit(run_one, run.data, campaign.base_dir, str((out / "runs" / run.scenario_hash).resolve()),
+                                run.name, key=f"btms-{run.scenario_hash}", pure=False)
+            futures[fut] = run
+        bar = Progress(len(todo), f"campaign {campaign.name}", enabled=progress)
+        try:
+            for fut in as_completed(futures):
+                rows.append(_row(campaign, futures[fut], fut.result(), commit))
+                write_results(table, rows)
+                stats["ran"] += 1
+                bar.update()
+        finally:
+            bar.close()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    stats["wall_s"] = time.perf_counter() - t0
+    return stats
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="btms campaign", description=__doc__.splitlines()[0])
+    ap.add_argument("campaign", help="campaign YAML (base + matrix)")
+    ap.add_argument("--out", help="campaign folder (default runs/campaign_<name>; reruns resume there)")
+    ap.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://HOST:8786)")
+    ap.add_argument("--workers", type=int, help="LocalCluster worker processes (default: the cores)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: {args.workers} (allowed: >= 1)")
+    campaign = load_campaign(args.campaign)           # everything validated before anything runs
+    out = Path(args.out or f"runs/campaign_{campaign.name}")
+    stats = run_campaign(campaign, out, scheduler=args.scheduler, workers=args.workers,
+                         progress=not args.quiet)
+    rate = f" in {stats['wall_s']:.1f} s on {stats.get('workers', 0)} workers" if stats["ran"] else ""
+    print(f"campaign {campaign.name}: {stats['runs']} runs, {stats['ran']} ran{rate}, "
+          f"{stats['skipped']} already in {stats['table']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

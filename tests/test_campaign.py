@@ -1,0 +1,89 @@
+"""btms campaign: matrix expansion, validation before running, Dask LocalCluster, Parquet, resume."""
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+
+pytest.importorskip("dask.distributed")
+pq = pytest.importorskip("pyarrow.parquet")
+
+from btms_hil.campaign import load_campaign, read_results, run_campaign, write_results  # noqa: E402
+from btms_hil.mil import run_mil                                                          # noqa: E402
+from btms_hil.scenario import load_scenario                                               # noqa: E402
+
+# warm start just below the rule-based fan's 35 degC on-point, so v_max changes the outcome
+CAMPAIGN = """\
+base: udds_rule_based
+set: {duration_s: 150, plant.initial_temp_c: 34.8}
+matrix: {cycle: [udds, us06], controller.v_max_mps: [24, 50]}
+"""
+
+
+@pytest.fixture(scope="module")
+def campaign_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("campaign")
+    (d / "c.yaml").write_text(CAMPAIGN)
+    camp = load_campaign(d / "c.yaml")
+    stats = run_campaign(camp, d / "out", workers=2, progress=False)
+    return d, camp, stats
+
+
+def test_matrix_is_the_product_and_runs_on_two_workers(campaign_run):
+    d, camp, stats = campaign_run
+    assert stats["workers"] == 2 and stats["ran"] == 4 and stats["skipped"] == 0
+    rows = read_results(d / "out" / "results.parquet")
+    combos = {(r["param.cycle"], r["param.controller.v_max_mps"]) for r in rows}
+    assert combos == {("udds", 24.0), ("udds", 50.0), ("us06", 24.0), ("us06", 50.0)}
+    assert len({r["scenario_hash"] for r in rows}) == 4
+    assert all(r["commit"] and r["commit"] != "unknown" for r in rows)
+    # every row is the MIL run of its scenario, run here directly as the reference
+    base = load_scenario("udds_rule_based")
+    for r in rows:
+        scn = replace(base, duration_s=150.0, cycle=r["param.cycle"],
+                      plant=replace(base.plant, initial_temp_c=34.8)).with_controller(
+                          v_max_mps=r["param.controller.v_max_mps"])
+        ref = run_mil(scn, progress=False).summary
+        for key in ("peak_temp_c", "final_temp_c", "fan_effort_m2ps", "final_soc"):
+            assert math.isclose(r[key], ref[key], rel_tol=0, abs_tol=1e-12), (r["run"], key)
+    # the matrix matters: a faster fan cools more on the same cycle
+    by = {(r["param.cycle"], r["param.controller.v_max_mps"]): r for r in rows}
+    assert by[("us06", 50.0)]["final_temp_c"] < by[("us06", 24.0)]["final_temp_c"]
+    assert (d / "out" / "runs" / rows[0]["scenario_hash"] / "timeseries.csv").is_file()
+
+
+def test_resume_skips_the_rows_already_in_the_table(campaign_run):
+    d, camp, _ = campaign_run
+    table = d / "out" / "results.parquet"
+    rows = read_results(table)
+    again = run_campaign(camp, d / "out", workers=2, progress=False)
+    assert again["ran"] == 0 and again["skipped"] == 4
+    assert read_results(table) == rows                      # untouched
+    dropped = rows[1]["scenario_hash"]
+    write_results(table, [r for r in rows if r["scenario_hash"] != dropped])
+    third = run_campaign(camp, d / "out", workers=1, progress=False)
+    assert third["ran"] == 1 and third["skipped"] == 3
+    after = read_results(table)
+    assert sorted(r["scenario_hash"] for r in after) == sorted(r["scenario_hash"] for r in rows)
+    redo = next(r for r in after if r["scenario_hash"] == dropped)
+    old = next(r for r in rows if r["scenario_hash"] == dropped)
+    assert redo["peak_temp_c"] == old["peak_temp_c"]
+
+
+@pytest.mark.parametrize("matrix, line", [
+    ("{cycle: [udds], controller.v_maxx_mps: [24]}",
+     r"^btms: c\.yaml: matrix\.controller\.v_maxx_mps: 24: .*unknown key.*v_maxx_mps.*\(allowed: .*v_max_mps"),
+    ("{plant.initial_soc: [0.5, 0.99]}", r"^btms: c\.yaml: matrix\.plant\.initial_soc: 0\.99: .*allowed: 0\.2 \.\. 0\.9"),
+    ("{cycle: [udds, nocycle]}", r"^btms: c\.yaml: matrix\.cycle: 'nocycle': cycle: unknown drive cycle"),
+])
+def test_a_bad_matrix_key_is_one_line_and_exit_2_before_anything_runs(tmp_path, matrix, line):
+    (tmp_path / "c.yaml").write_text(f"base: udds_rule_based\nmatrix: {matrix}\n")
+    r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "campaign", "c.yaml", "--out", "out"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1, r.stderr
+    assert __import__("re").match(line, r.stderr), r.stderr
+    assert not (tmp_path / "out").exists()
