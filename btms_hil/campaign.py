@@ -211,10 +211,11 @@ def run_one(data: dict, base_dir: str, out_dir: str, scenario_name: str) -> dict
     from .mil import run_mil
 
     scn = scenario_from_mapping({**data, "name": scenario_name}, scenario_name, base_dir)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_mil(scn, out_dir, progress=False)
     row = {k: v for k, v in res.summary.items() if isinstance(v, (int, float, str, bool))}
     row["run_wall_s"] = time.perf_counter() - t0
+    row["run_cpu_s"] = time.process_time() - c0     # wall >> cpu: the worker waited for a core
     row["worker_pid"] = os.getpid()
     return row
 
@@ -259,9 +260,9 @@ def _client(scheduler: str | None, workers: int | None):
         return Client(scheduler, timeout=30), None
     n = workers or os.cpu_count() or 1
     # one single-threaded process per core: MIL is pure-Python/numpy and holds the GIL;
-    # loopback only, no dashboard (the rig's traffic stays on this host)
+    # loopback only (scheduler, workers, dashboard on a free port): nothing leaves this host
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.CRITICAL)
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
 
