@@ -1,0 +1,103 @@
+"""udp_multicast between OS processes inside a private network namespace (btms_hil.netns).
+
+Two processes inside the namespace - a sender of real PLANT_MEASUREMENTS frames
+(the rig's codec) and a recorder - meet on the run's multicast group.  Proof that
+nothing left the namespace: its only interface is lo, lo's transmit counter inside
+rose by at least the frames sent, and the transmit counters of every host interface
+other than lo rose by less than that (the frames were not sent there).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from btms_hil.netns import netns_argv, run_group, unavailable
+
+N_FRAMES = 3000
+
+INSIDE = r'''
+import json, subprocess, sys, time
+from pathlib import Path
+group, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+def dev():     # /proc/net/dev is the reader's namespace (/sys/class/net would be the host's)
+    rows = [l.split(":", 1) for l in Path("/proc/net/dev").read_text().splitlines()[2:]]
+    return {name.strip(): int(v.split()[9]) for name, v in rows}
+links = sorted(dev())
+tx = lambda: dev()["lo"]
+recorder = subprocess.Popen([sys.executable, "-c", f"""
+import can, sys
+bus = can.Bus(interface="udp_multicast", channel="{group}", port={port})
+print("ready", flush=True)
+got = []
+while True:
+    m = bus.recv(2.0)
+    if m is None:
+        break
+    got.append(int.from_bytes(m.data[:2], "little", signed=True))
+bus.shutdown()
+print(len(got), len(set(got)))
+"""], stdout=subprocess.PIPE, text=True)
+assert recorder.stdout.readline().strip() == "ready"
+before = tx()
+sender = subprocess.run([sys.executable, "-c", f"""
+import can, time
+from dbc.codec import Packer
+bus = can.Bus(interface="udp_multicast", channel="{group}", port={port})
+packer = Packer("PLANT")
+for k in range({n}):
+    frame = packer.pack("PLANT_MEASUREMENTS", ModuleTemp=25.0 + 0.01 * (k % 3000), InletAirTemp=25.0,
+                        CellCurrent=10.0)
+    bus.send(frame.to_message())
+    if k % 200 == 199:
+        time.sleep(0.002)      # let the recorder drain its socket buffer
+bus.shutdown()
+"""], capture_output=True, text=True)
+received, distinct = map(int, recorder.communicate(timeout=60)[0].split())
+print(json.dumps({"links": links, "lo_tx": tx() - before, "received": received, "distinct": distinct,
+                  "sender_rc": sender.returncode, "sender_err": sender.stderr[-500:]}))
+'''
+
+
+def _host_tx() -> int:
+    """Packets sent by the host's interfaces other than lo (/proc/net/dev: tx packets, column 10)."""
+    rows = [line.split(":", 1) for line in Path("/proc/net/dev").read_text().splitlines()[2:]]
+    return sum(int(v.split()[9]) for name, v in rows if name.strip() != "lo")
+
+
+@pytest.fixture(scope="module")
+def netns_ok():
+    why = unavailable()
+    if why:
+        pytest.skip(why)
+
+
+def test_udp_multicast_between_processes_stays_in_the_namespace(netns_ok, tmp_path):
+    script = tmp_path / "inside.py"
+    script.write_text(INSIDE)
+    group, port = run_group(str(tmp_path))
+    host_before = _host_tx()
+    r = subprocess.run(netns_argv([sys.executable, str(script), group, str(port), str(N_FRAMES)]),
+                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    host_sent = _host_tx() - host_before
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["sender_rc"] == 0, res["sender_err"]
+    print(f"netns: {res['received']} of {N_FRAMES} frames received, lo tx +{res['lo_tx']}, "
+          f"host interfaces tx +{host_sent}")
+    assert res["links"] == ["lo"]
+    assert res["received"] == N_FRAMES and res["distinct"] == N_FRAMES
+    assert res["lo_tx"] >= N_FRAMES
+    assert host_sent < N_FRAMES // 2
+
+
+def test_run_groups_are_site_local_and_differ_per_run():
+    groups = {run_group(f"run-{k}") for k in range(50)}
+    assert len(groups) == 50
+    for group, port in groups:
+        a, b, c, d = map(int, group.split("."))
+        assert a == 239 and 0 <= b <= 255 and 0 <= c <= 255 and 1 <= d <= 255
+        assert 20000 <= port < 60000
