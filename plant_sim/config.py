@@ -32,8 +32,9 @@ class PlantConfig:
     # model: fmu (plant_sim.fmu_plant): the FMU and which of its variables play which role
     fmu_path: str = spec("", doc="FMI 2.0 co-simulation FMU (model: fmu), relative to the scenario file")
     fmu_map: dict = spec(default_factory=dict,
-                         doc="role -> FMU variable name; roles: fan_velocity_mps, inlet_temp_c, current_a, "
-                             "module_temp_c, soc (default: the names of a btms export-fmu FMU)")
+                         doc="role -> FMU variable name ('' = none); roles: fan_velocity_mps, inlet_temp_c, "
+                             "current_a, module_temp_c, soc, initial_temp_c, initial_soc, resistance_factor "
+                             "(default: the names of a btms export-fmu FMU)")
     fmu_start: dict = spec(default_factory=dict, doc="FMU variable name -> start value (e.g. use_cycle: false)")
 
     def check(self) -> None:

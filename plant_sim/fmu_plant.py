@@ -5,8 +5,9 @@ Same interface as :class:`plant_sim.plant.PhevPlant` (``step``, ``measurement``,
 run it unchanged.  FMPy loads and steps the FMU; ``fmu_map`` says which FMU
 variable plays which role:
 
-    inputs   fan_velocity_mps (required), inlet_temp_c, current_a
-    outputs  module_temp_c (required), soc
+    inputs      fan_velocity_mps (required), inlet_temp_c, current_a
+    outputs     module_temp_c (required), soc
+    parameters  initial_temp_c, initial_soc, resistance_factor (set from the plant section)
 
 The trip (the load the ECU's trip prediction sees, and the current reported on
 the bus) is the scenario's drive cycle through the Prius powertrain, as for the
@@ -32,9 +33,14 @@ from .plant import PhevPlant, PlantMeasurement
 
 INPUT_ROLES = ("fan_velocity_mps", "inlet_temp_c", "current_a")
 OUTPUT_ROLES = ("module_temp_c", "soc")
-#: the variable names of an FMU written by ``btms export-fmu`` (plant_sim/fmu_slave.py)
+#: the plant section's values handed to the FMU's parameters before initialisation
+PARAMETER_ROLES = ("initial_temp_c", "initial_soc", "resistance_factor")
+ROLES = INPUT_ROLES + OUTPUT_ROLES + PARAMETER_ROLES
+#: the variable names of an FMU written by ``btms export-fmu`` (plant_sim/fmu_slave.py);
+#: map a role to "" to leave it out (an FMU without that variable)
 DEFAULT_MAP = {"fan_velocity_mps": "fan_velocity_mps", "inlet_temp_c": "inlet_temp_c",
-               "module_temp_c": "module_temp_c", "soc": "soc"}
+               "module_temp_c": "module_temp_c", "soc": "soc", "initial_temp_c": "initial_temp_c",
+               "initial_soc": "initial_soc", "resistance_factor": "resistance_factor"}
 
 
 def check_fmu_config(cfg: PlantConfig) -> None:
@@ -42,8 +48,8 @@ def check_fmu_config(cfg: PlantConfig) -> None:
     if not cfg.fmu_path:
         raise ValueError("model: fmu needs fmu_path (an FMI 2.0 co-simulation .fmu)")
     for role in cfg.fmu_map:
-        if role not in INPUT_ROLES + OUTPUT_ROLES:
-            raise ValueError(f"fmu_map.{role}: unknown role (allowed: {', '.join(INPUT_ROLES + OUTPUT_ROLES)})")
+        if role not in ROLES:
+            raise ValueError(f"fmu_map.{role}: unknown role (allowed: {', '.join(ROLES)})")
     roles = {**DEFAULT_MAP, **cfg.fmu_map}
     for role in ("fan_velocity_mps", "module_temp_c"):
         if not roles.get(role):
@@ -76,7 +82,8 @@ class FmuPlant:
             if name not in variables:
                 raise ConfigError(f"plant.fmu_map.{role}: {name!r} is not a variable of {path.name} "
                                   f"(allowed: {', '.join(sorted(variables))})")
-            want = ("input",) if role in INPUT_ROLES else ("output", "local")
+            want = ("input",) if role in INPUT_ROLES else ("parameter",) if role in PARAMETER_ROLES \
+                else ("output", "local")
             if variables[name].causality not in want or variables[name].type != "Real":
                 raise ConfigError(f"plant.fmu_map.{role}: {name!r} is a {variables[name].causality} "
                                   f"{variables[name].type}; the role needs a Real {' or '.join(want)}")
@@ -98,6 +105,9 @@ class FmuPlant:
         self._fmu = fmu
         self._finalizer = weakref.finalize(self, _release, fmu, self._dir)
         fmu.setupExperiment(startTime=0.0)
+        params = [r for r in PARAMETER_ROLES if r in self._vr]
+        if params:
+            fmu.setReal([self._vr[r] for r in params], [float(getattr(cfg, r)) for r in params])
         for name, value in cfg.fmu_start.items():
             v = variables[name]
             setter = {"Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean,

@@ -135,7 +135,7 @@ def test_mil_on_the_fmu_plant_equals_mil_on_the_native_plant(phev, tmp_path, how
     scn = replace(scn, plant=replace(scn.plant, initial_temp_c=34.5))
     fmu_map = {"current_a": "current_a"} if how == "current_input" else {}
     start = {"use_cycle": False} if how == "current_input" else {}
-    fmu = export_fmu(scn, tmp_path / "p.fmu")
+    # the FMU was exported at 25 degC: the plant section's initial_temp_c reaches its parameter
     native = run_mil(scn, tmp_path / "native", progress=False)
     on_fmu = run_mil(_fmu_scenario(scn, fmu, fmu_map=fmu_map, fmu_start=start), tmp_path / "fmu",
                      progress=False)
@@ -160,3 +160,44 @@ def test_fmu_plant_config_errors(phev, tmp_path):
         build_plant(bad, load_cycle(scn))
     with pytest.raises(ConfigError, match="no such file"):
         build_plant(_fmu_scenario(scn, tmp_path / "none.fmu").plant, load_cycle(scn))
+
+
+def test_the_rigs_plant_node_on_the_fmu_equals_it_on_the_native_plant(phev, tmp_path):
+    """The real-time plant process's loop (plant_sim.node.PlantNode) at the rig's 10 ms step,
+    on a virtual bus with no ECU: the safe fan holds, so both runs are deterministic; a
+    simulated clock stands in for the wall clock."""
+    import uuid
+
+    import can
+
+    from plant_sim.node import PlantNode
+
+    scn, fmu = phev
+    scn = replace(scn, plant=replace(scn.plant, initial_temp_c=30.0, step_s=0.01))
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self):
+            return self.t
+
+        def sleep(self, dt):
+            self.t += dt
+
+    rows = {}
+    for kind, cfg in (("native", scn.plant), ("fmu", replace(scn.plant, model="fmu", fmu_path=str(fmu)))):
+        bus = can.Bus(interface="virtual", channel=f"fmu-test-{uuid.uuid4().hex}")
+        clock = Clock()
+        try:
+            node = PlantNode(bus, build_plant(cfg, load_cycle(scn)), cfg, duration_s=60.0, clock=clock,
+                             sleep=clock.sleep)
+            node.run()
+        finally:
+            bus.shutdown()
+        rows[kind] = node.rows
+    a = np.array([r["module_temp_c"] for r in rows["native"]])
+    b = np.array([r["module_temp_c"] for r in rows["fmu"]])
+    assert len(a) == len(b) > 500
+    assert all(r["fan_velocity_mps"] == scn.plant.safe_fan_mps for r in rows["fmu"])
+    print(f"plant node native vs FMU over 60 s at 10 ms: max |dT| = {np.abs(a - b).max():.3e} K")
+    assert np.abs(a - b).max() < 1e-6 and a[0] - a[-1] > 0.05    # the safe fan cools the warm pack
