@@ -191,7 +191,7 @@ def block_results(d) -> str:
         out += ["", wrap("(A negative dJ of RTI/C-GMRES is possible: the closed-loop cost of a window is not "
                          "what each horizon problem minimises.)"), ""]
     wh = [x for x in d["whole"] if x["n"] == 400]
-    out += [f"**Whole trips, N_p = 400** (every sample; wall = the whole loop incl. the plant step)", ""]
+    out += ["**Whole trips, N_p = 400** (every sample; wall = the whole loop incl. the plant step)", ""]
     out += _table(["scenario", "solver", "wall of the run", "median", "p99", "cpu p99", "dJ", "reinit"],
                   [[SCEN_LABEL[x["scenario"]], x["solver"], f"{x['wall_s']:.3g} s", ms3(x["med_s"]), ms3(x["p99_s"]),
                     ms3(x["cpu_p99_s"]), e1(x["dJ"]), "-" if x["reinit"] is None else str(x["reinit"])] for x in wh])

@@ -42,11 +42,9 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import can
 import numpy as np
 
 from btms_schema import BtmsError, ConfigError, RigError
-from btms_schema.scenario import ScenarioFile
 from dbc import check_log
 from dbc.bus import open_bus
 from dbc.node_runtime import EXIT_USAGE, ArgumentParser, WatchedNotifier, add_rt_priority, write_json
@@ -71,7 +69,7 @@ def trip_prediction(scn: Scenario, out_dir: Path) -> Path:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "trip_prediction.csv"
-    build_plant(scn.plant, scn.drive_cycle()).trip_profile.to_csv(path)
+    build_plant(scn.plant, scn.drive_cycle(), scn.base_dir).trip_profile.to_csv(path)
     return path
 
 
@@ -108,11 +106,14 @@ def _ecu_priority(rt_priority: int) -> int:
 
 
 class _Recorder:
-    """The bus recorder: the launcher's own bus connection, every frame to ``bus.log``."""
+    """The bus recorder: the launcher's own bus connection, every frame to ``rig.bus_log`` in
+    the format of its suffix (dbc.buslog), stamped with the scenario's channel name."""
 
-    def __init__(self, rig, path: Path):
+    def __init__(self, rig, out: Path):
+        from dbc.buslog import open_bus_logger
+
         self.bus = open_bus(rig)
-        self.writer = can.Logger(str(path))
+        self.writer = open_bus_logger(out / rig.bus_log, channel=rig.channel)
         self.notifier = WatchedNotifier(self.bus, [self.writer], timeout=0.05)
 
     def close(self) -> None:
@@ -133,7 +134,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     rig = replace(scn.rig, interface="virtual")
     f = replace(scn.file, rig=rig)
     app = build_application(f, trip_csv)
-    recorder = _Recorder(rig, out / "bus.log")
+    recorder = _Recorder(rig, out)
     buses = [open_bus(rig, node="PLANT"), open_bus(rig, node="ECU")]
     ecu = EcuNode(buses[1], app, platform=scn.platform, realtime_factor=rig.realtime_factor,
                   timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
@@ -243,7 +244,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
                                        stdout=logs[name], stderr=subprocess.STDOUT)
         return procs[name]
 
-    recorder = _Recorder(scn.rig, out / "bus.log")
+    recorder = _Recorder(scn.rig, out)
     interrupted = False
     try:
         ecu = start("ecu", ecu_cmd)
@@ -478,7 +479,7 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
     write_csv(hil, out / "hil_timeseries.csv")
     table = summary_table([s_mil, s_hil], ev=ev, columns=TABLE_COLUMNS)
     rtf = scn.rig.realtime_factor
-    log = check_log(out / "bus.log", realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(scn.command_period_s))
+    log = check_log(out / scn.rig.bus_log, realtime_factor=rtf, cycle_times_s=_ecu_cycle_times(scn.command_period_s))
     note = IN_PROCESS_NOTE if run["mode"] == "in-process" else PROCESSES_NOTE.format(bus=run["bus"])
     diff = (f"MIL vs HIL maximum |T_HIL - T_MIL| = {cmp['max_abs_temp_diff_k']:.4f} K at t = "
             f"{cmp['max_abs_temp_diff_at_s']:.0f} s (RMS {cmp['rms_temp_diff_k']:.4f} K, mean |dV| "
@@ -580,6 +581,8 @@ def main(argv=None, prog: str = "btms hil") -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="both nodes as threads on python-can's virtual bus (hosts without vcan0)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--bus-log", metavar="NAME", help="bus recording in the run folder, format by suffix: .log "
+                                                      "(candump), .asc, .blf, .trc, .mf4 (default rig.bus_log)")
     add_rt_priority(ap, "the plant loop (the ECU at N-1)")
     phase = ap.add_mutually_exclusive_group()
     phase.add_argument("--prepare", action="store_true",
@@ -593,6 +596,8 @@ def main(argv=None, prog: str = "btms hil") -> int:
     out = None
     try:
         scn = load_scenario(args.scenario)
+        if args.bus_log:
+            scn = scn.replace(rig=dict(scn.mapping()["rig"], bus_log=args.bus_log))
         out = Path(args.out) if args.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_hil_{scn.name}"
         if not args.in_process and not args.report_only:
             open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any file

@@ -53,7 +53,7 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
     """Run one scenario closed loop.  ``plant_step_s`` defaults to the plant's step in the
     scenario if it is >= 0.1 s, else to 0.1 s (the plant's exact step is accurate at 1 s;
     MIL does not need the rig's 10 ms)."""
-    plant = build_plant(scn.plant, scn.drive_cycle())
+    plant = build_plant(scn.plant, scn.drive_cycle(), scn.base_dir)
     out = Path(out_dir) if out_dir else None
     if out:
         out.mkdir(parents=True, exist_ok=True)

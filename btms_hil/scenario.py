@@ -72,8 +72,13 @@ class Scenario:
 
 def validate(f: ScenarioFile) -> Scenario:
     """Every section of a scenario file, by its owner; the cycle is loaded once to check it."""
+    from dbc.buslog import bus_log_problem
+
     scn = Scenario(f, plant_config(f), parse_controller(f), load_control_model(f))
     plant_cycle(f)
+    problem = bus_log_problem(f.rig.bus_log)
+    if problem:
+        raise ConfigError(f"{f.where('rig.bus_log')}: {problem}")
     return scn
 
 

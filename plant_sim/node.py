@@ -336,7 +336,7 @@ def build_node(scn: ScenarioFile, bus: can.BusABC, out_dir=None, **kwargs) -> Pl
     """The scenario's plant on its cycle, ready to run on ``bus``; the ECU's command period is
     the scenario's ``rig.command_period_s`` (the same key the ECU reads)."""
     cfg = plant_config(scn)
-    plant = build_plant(cfg, plant_cycle(scn))
+    plant = build_plant(cfg, plant_cycle(scn), scn.base_dir)
     return PlantNode(bus, plant, cfg, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
                      command_cycle_s=scn.command_period_s, timeout_cycles=scn.rig.command_timeout_cycles,
                      out_dir=out_dir, **kwargs)    # the cycle is already truncated to duration_s
