@@ -418,7 +418,8 @@ class MessageMonitor(can.Listener):
       ``MessageState.CONFLICT`` (nothing accepted) until no conflict was seen for a timeout;
       two resynchronisations within a timeout (two interleaved counters) count as a conflict too;
     * any other counter is WRONGSEQUENCE and becomes the resync candidate: the next frame
-      continuing it is accepted (a sender restarted within the timeout costs one frame);
+      continuing it is accepted (a sender restarted within the timeout costs one frame, or
+      is a conflict if its new counter lands up to max_delta behind the old one);
     * after a timeout (last accepted frame ``timeout_cycles`` cycles old) the first authentic
       frame is accepted as INITIAL whatever its counter: a restarted sender counts from its
       first frame.  A frame identical to one seen within the last timeout stays REPEATED

@@ -122,18 +122,21 @@ def test_two_processes_reject_corrupt_commands_and_go_safe_when_the_ecu_is_kille
         while plant_time() < 4.5:
             assert plant.poll() is None and time.monotonic() < end, "plant did not start"
             time.sleep(0.05)
-        # the ECU commands 24 m/s (36 degC > 35 degC); inject a bad-CRC and a stalled-counter frame
+        # the ECU commands 24 m/s (36 degC > 35 degC); inject a byte-exact replay of its last
+        # command (a repeat under the E2E rules: not an error) and a bad-CRC frame asking 0 m/s
+        drain()
+        last_frame = next(m for m in reversed(frames) if m.arbitration_id == DB.get_message_by_name(
+            "ECU_FAN_COMMAND").frame_id)
         cmd = decoded("ECU_FAN_COMMAND")[-1][1]
         assert cmd["FanVelocityCmd"] == pytest.approx(24.0)
         pk = Packer("ECU")
         last = int(cmd["ECU_FAN_COMMAND_Counter"])
-        for counter, corrupt in ((last, False), ((last + 1) % 16, True)):   # stalled counter; bad CRC
-            f = pk.pack("ECU_FAN_COMMAND", counter=counter, FanVelocityCmd=0.0, TemperingPowerCmd=0.0,
-                        ControllerMode="RULE_BASED", ControlStep=int(cmd["ControlStep"]))
-            data = bytearray(f.data)
-            if corrupt:
-                data[7] ^= 0xA5
-            vcan0.send(can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=False))
+        f = pk.pack("ECU_FAN_COMMAND", counter=(last + 1) % 16, FanVelocityCmd=0.0, TemperingPowerCmd=0.0,
+                    ControllerMode="RULE_BASED", ControlStep=int(cmd["ControlStep"]))
+        corrupt = bytearray(f.data)
+        corrupt[7] ^= 0xA5
+        for data in (bytes(last_frame.data), bytes(corrupt)):
+            vcan0.send(can.Message(arbitration_id=f.arbitration_id, data=data, is_extended_id=False))
         t_inject = time.time()
         while plant_time() < 8.5:
             time.sleep(0.05)
@@ -141,7 +144,7 @@ def test_two_processes_reject_corrupt_commands_and_go_safe_when_the_ecu_is_kille
         assert after and all(v["FanVelocityApplied"] == pytest.approx(24.0) and v["SafeFanActive"] == 0
                              for v in after)
         diag = decoded("PLANT_DIAG")
-        assert diag[-1][1]["CmdRejectCount"] == 2
+        assert diag[-1][1]["CmdRejectCount"] == 1
         ecu.send_signal(signal.SIGKILL)                    # the ECU dies without a word
         ecu.wait(10)
         t_last_cmd = decoded("ECU_FAN_COMMAND")[-1][0]
@@ -162,4 +165,5 @@ def test_two_processes_reject_corrupt_commands_and_go_safe_when_the_ecu_is_kille
                 p.wait(30)
         notifier.stop()
     summary = json.loads((out / "plant_summary.json").read_text())
-    assert summary["finished"] and summary["cmd_rejects"] == {"dlc": 0, "crc": 1, "counter": 1, "range": 0}
+    assert summary["finished"] and summary["cmd_rejects"] == {"dlc": 0, "crc": 1, "range": 0, "wrong_sequence": 0,
+                                                              "conflict": 0, "held": 0}

@@ -8,7 +8,7 @@ node ONCE and scripts one run through its phases; the tests then judge the evide
 the candump log (the third-party client's view) and the plant's own records:
 
     ECU up, plant up -> clean run (to plant time CLEAN_END_S)      test 1: log decodes, cycles
-    -> cansend: wrong CRC, then stalled counter                     test 2: rejected, fan kept
+    -> cansend: wrong CRC, then a replay of a genuine command      test 2: rejected / a repeat, fan kept
     -> cangen: random IDs/DLCs/data, then random data on 0x100      test 2: no crash, none accepted
     -> kill -9 of the ECU in mid command cycle                      test 3: safe fan in < 3 cycles
     -> SIGINT plant, stop candump
@@ -238,16 +238,17 @@ def run(tmp_path_factory) -> RigRun:
         wait_for(lambda: len(tap.genuine(DIAG, t_crc)) >= 2, 10 * DIAG.cycle_time / 1000 / rtf + 10,
                  "two PLANT_DIAG after the wrong-CRC frame", procs, out)
 
-        # -- cansend: right after a genuine command, a copy of its counter (stalled), CRC right
+        # -- cansend: right after a genuine command, a byte-exact replay of it: the E2E rules make
+        # it a repeat (no new data, not an error; the same counter with OTHER data would be a
+        # sequence conflict and put the plant in its safe state, tested on the host)
         now = time.time()
         wait_for(lambda: tap.genuine(CMD, now), 4 * cmd_wall + 10, "a fresh ECU command", procs, out)
-        _, fresh, _ = tap.genuine(CMD, now)[0]
-        data = command_payload(fresh["ECU_FAN_COMMAND_Counter"], fresh["ControlStep"], crc_ok=True)
-        r.injected.append((cansend(CMD.frame_id, data, channel), CMD.frame_id, data, "counter"))
+        data = bytes(tap.genuine(CMD, now)[0][2].data)
+        r.injected.append((cansend(CMD.frame_id, data, channel), CMD.frame_id, data, None))
         t_stall = r.injected[-1][0]
         r.marks["stall_lead_s"] = t_stall - tap.genuine(CMD, now)[0][0]
         wait_for(lambda: len(tap.genuine(DIAG, t_stall)) >= 2, 10 * DIAG.cycle_time / 1000 / rtf + 10,
-                 "two PLANT_DIAG after the stalled-counter frame", procs, out)
+                 "two PLANT_DIAG after the replayed frame", procs, out)
 
         # -- cangen: random IDs, DLCs and data; then random data on the command ID
         r.marks["cangen_start"] = time.time()
@@ -369,10 +370,11 @@ def test_candump_log_of_the_clean_run_decodes_with_valid_counters_crcs_and_cycle
 
 # ----------------------------------------------------------------------------- test 2
 
-def test_cansend_wrong_crc_and_stalled_counter_are_rejected_and_change_nothing(run):
-    """Each hand-built ECU_FAN_COMMAND (77.77 m/s) raises PLANT_DIAG.CmdRejectCount by one
-    (read from candump's log) for the reason the contract names, and 77.77 m/s never reaches
-    the plant's applied fan: PLANT_STATUS keeps the ECU's command, plant.csv never holds it."""
+def test_cansend_wrong_crc_rejected_and_a_replay_is_a_repeat_and_change_nothing(run):
+    """The hand-built ECU_FAN_COMMAND with a wrong CRC (77.77 m/s) raises PLANT_DIAG.CmdRejectCount
+    by one (read from candump's log); the byte-exact replay of a genuine command is a repeat, not
+    a reject (the contract's verdict on both in their place in the stream); 77.77 m/s never
+    reaches the plant's applied fan: PLANT_STATUS keeps the ECU's command, plant.csv never holds it."""
     r = run
     (t_crc, _, _, _), (t_stall, _, _, _) = r.injected
     def diag_counts(t0, t1):
@@ -389,10 +391,9 @@ def test_cansend_wrong_crc_and_stalled_counter_are_rejected_and_change_nothing(r
                    if m.arbitration_id == CMD.frame_id and m.timestamp < r.marks["cangen_start"])
     assert after_stall[-1] == expected, (after_stall, expected)
     print(f"[canutils] CmdRejectCount on the bus: before {diag_counts(-math.inf, t_crc)[-1]}, after the wrong CRC "
-          f"{after_crc[-1]}, after the stalled counter {after_stall[-1]} (sent {r.marks['stall_lead_s'] * 1e3:.0f} ms "
+          f"{after_crc[-1]}, after the replay {after_stall[-1]} (sent {r.marks['stall_lead_s'] * 1e3:.0f} ms "
           f"after the genuine command)")
-    assert expected == 2, ("the ECU's next command beat the stalled copy to the plant "
-                           f"(lead {r.marks['stall_lead_s'] * 1e3:.0f} ms): {expected} rejects")
+    assert expected == 1, f"{expected} rejects: only the wrong CRC is one (a replay is a repeat)"
     # the applied fan is the ECU's command throughout the injections
     ecu_fans = {round(CMD.decode(m.data)["FanVelocityCmd"], 2) for m in r.frames(CMD, -math.inf, t_crc)}
     window = r.statuses(t_crc, r.marks["cangen_start"])
