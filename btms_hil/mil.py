@@ -68,7 +68,9 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
     ev = scn.platform == "ev"
     cfg = scn.score()
     rec = RunRecord(label or scn.name, temp_limit_c=cfg.temp_max_c, temp_ref_c=cfg.temp_ref_c,
-                    meta={"scenario": scn.source, "cycle": scn.cycle, "controller": app.name})
+                    meta={"scenario": scn.source, "cycle": scn.cycle, "controller": app.name,
+                          "reference_c": scn.controller_spec.reference_c if controller is None else None})
+    speed = np.asarray(plant.trip_profile.speed_mps, dtype=float)
     stream = CsvStream(out / "timeseries.csv") if out else None
     bar = Progress(n_samples, f"MIL {rec.label}", enabled=progress)
     temp_next, vel = [], []
@@ -81,7 +83,8 @@ def run_mil(scn: Scenario, out_dir: str | Path | None = None, *, plant_step_s: f
                 plant.step(h, y.fan_velocity_mps, y.tempering_power_w)
             applied = plant.measurement()
             row = dict(time_s=m.time_s, module_temp_c=m.module_temp_c, inlet_temp_c=m.inlet_temp_c,
-                       current_a=m.current_a, soc=m.soc, fan_velocity_mps=applied.fan_velocity_mps,
+                       current_a=m.current_a, speed_mps=float(speed[min(int(m.time_s + 1e-9), speed.size - 1)]),
+                       soc=m.soc, fan_velocity_mps=applied.fan_velocity_mps,
                        tempering_power_w=applied.tempering_power_w, mode=y.mode, status=int(y.status),
                        iterations=y.iterations, fallback=y.fallback, solver_fallback=y.solver_fallback,
                        turnaround_s=y.turnaround_s, cost=y.cost)

@@ -18,7 +18,7 @@ import numpy as np
 
 #: columns of a run's time-series CSV, in order
 COLUMNS = (
-    "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
+    "time_s", "module_temp_c", "inlet_temp_c", "current_a", "speed_mps", "soc", "fan_velocity_mps",
     "tempering_power_w", "mode", "status", "iterations", "fallback", "solver_fallback", "turnaround_s", "cost",
 )
 
@@ -158,27 +158,51 @@ def summary_table(summaries: list[dict], ev: bool = False, columns=None) -> str:
 
 
 def plot_runs(records: list[RunRecord], path: str | Path, title: str = "", ev: bool = False) -> Path:
-    """Temperature and actuator over time, runs overlaid (like the thesis's figures)."""
+    """What an engineer reads at a glance, runs overlaid (like the thesis's figures): module and
+    inlet (cabin) temperature with the limit, and the reference only where a controller tracks
+    one; the actuator (fan air velocity, or the EV's tempering power in kW); the load (cell
+    current and vehicle speed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [3, 2, 2]})
+    refs = set()
     for rec in records:
         t = rec.column("time_s")
-        axes[0].plot(t, rec.column("module_temp_c"), label=rec.label, lw=1.2)
-        actuator = rec.column("tempering_power_w") if ev else rec.column("fan_velocity_mps")
-        axes[1].step(t, actuator, where="post", label=rec.label, lw=1.0)
+        line, = axes[0].plot(t, rec.column("module_temp_c"), label=rec.label, lw=1.2)
+        if rec.meta.get("reference_c") is not None:
+            refs.add(float(rec.meta["reference_c"]))
+        if ev:
+            axes[1].step(t, rec.column("tempering_power_w") / 1e3, where="post", label=rec.label, lw=1.0,
+                         color=line.get_color())
+        else:
+            axes[1].step(t, rec.column("fan_velocity_mps"), where="post", label=rec.label, lw=1.0,
+                         color=line.get_color())
     if records:
-        axes[0].axhline(records[0].temp_limit_c, color="r", ls="--", lw=0.8, label="limit")
-        axes[0].axhline(records[0].temp_ref_c, color="g", ls=":", lw=0.8, label="reference")
-    axes[0].set_ylabel("module temperature [°C]")
-    axes[1].set_ylabel("tempering power [W]" if ev else "fan air velocity [m/s]")
-    axes[1].set_xlabel("time [s]")
+        r0 = records[0]
+        t0 = r0.column("time_s")
+        axes[0].plot(t0, r0.column("inlet_temp_c"), color="0.5", ls="--", lw=0.9, label="inlet (cabin) air")
+        axes[0].axhline(r0.temp_limit_c, color="r", ls="--", lw=0.8, label=f"limit {r0.temp_limit_c:g} °C")
+        for ref in sorted(refs):
+            axes[0].axhline(ref, color="g", ls=":", lw=0.8, label=f"reference {ref:g} °C")
+        axes[2].plot(t0, r0.column("current_a"), color="tab:purple", lw=0.7, label="cell current")
+        speed = r0.column("speed_mps")
+        if np.isfinite(speed).any():
+            ax_v = axes[2].twinx()
+            ax_v.plot(t0, speed * 3.6, color="tab:gray", lw=0.7, alpha=0.8, label="vehicle speed")
+            ax_v.set_ylabel("vehicle speed [km/h]")
+            ax_v.legend(fontsize=8, loc="upper right")
+    axes[0].set_ylabel("temperature [°C]")
+    axes[1].set_ylabel("tempering power [kW]" if ev else "fan air velocity [m/s]")
+    axes[2].set_ylabel("cell current [A]" if not ev else "pack current [A]")
+    axes[2].set_xlabel("time [s]")
     axes[0].legend(fontsize=8, loc="best")
-    axes[0].grid(alpha=0.3)
-    axes[1].grid(alpha=0.3)
+    axes[2].legend(fontsize=8, loc="upper left")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

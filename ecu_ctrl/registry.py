@@ -204,6 +204,16 @@ class ControllerSpec:
         return float(self.settings.sample_s)
 
     @property
+    def reference_c(self) -> float | None:
+        """The temperature the controller tracks (None for the thermostat and the fixed fan):
+        what a plot draws as its reference line."""
+        st = self.settings
+        if self.type in ("rule_based", "always_on", "ev_rule_based"):
+            return None
+        setpoint = getattr(st, "setpoint_c", None)
+        return float(setpoint if setpoint is not None else st.temp_ref_c)
+
+    @property
     def needs_trip(self) -> bool:
         t = REGISTRY[self.type]
         if t.needs_trip:
