@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from btms_schema import ConfigError
+
 from .controller import Preview
 
 
@@ -127,27 +129,36 @@ class PerfectPreview:
         """Read a CSV with header ``time_s,current_a[,traction_power_w]`` (the EV may give
         ``time_s,traction_power_w`` only)."""
         path = Path(path)
-        with path.open(newline="") as fh:
+        try:
+            fh = path.open(newline="", encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the trip prediction ({exc.strerror or exc})") from None
+        with fh:
             reader = csv.reader(fh)
             try:
                 header = [h.strip() for h in next(reader)]
+                rows = [r for r in reader if r and any(c.strip() for c in r)]
             except StopIteration:
-                raise ValueError(f"{path}: empty preview CSV (expected header time_s,current_a"
-                                 f"[,traction_power_w])") from None
-            rows = [r for r in reader if r and any(c.strip() for c in r)]
+                raise ConfigError(f"{path}: empty preview CSV (expected header time_s,current_a"
+                                  f"[,traction_power_w])") from None
+            except UnicodeDecodeError as exc:
+                raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
         allowed = {"time_s", "current_a", "traction_power_w"}
         unknown = set(header) - allowed
         if unknown or "time_s" not in header or not ({"current_a", "traction_power_w"} & set(header)):
-            raise ValueError(f"{path}: preview CSV header {header} is invalid (allowed columns: "
-                             f"time_s,current_a[,traction_power_w])")
+            raise ConfigError(f"{path}: preview CSV header {header[:5]} is invalid (allowed columns: "
+                              f"time_s,current_a[,traction_power_w])")
         try:
             data = np.array([[float(c) for c in r] for r in rows], dtype=float)
         except ValueError as exc:
-            raise ValueError(f"{path}: non-numeric value in preview CSV ({exc})") from None
+            raise ConfigError(f"{path}: non-numeric value in preview CSV ({exc})") from None
         if data.ndim != 2 or data.shape[1] != len(header):
-            raise ValueError(f"{path}: every row needs {len(header)} values ({','.join(header)})")
+            raise ConfigError(f"{path}: every row needs {len(header)} values ({','.join(header)})")
         col = {h: data[:, i] for i, h in enumerate(header)}
-        return cls(col["time_s"], col.get("current_a"), col.get("traction_power_w"), interpolation)
+        try:
+            return cls(col["time_s"], col.get("current_a"), col.get("traction_power_w"), interpolation)
+        except ValueError as exc:            # the profile's own checks (monotonic, finite, lengths)
+            raise ConfigError(f"{path}: {exc}") from None
 
     def observe(self, time_s: float, current_a: float | None = None,
                 traction_power_w: float | None = None) -> None:

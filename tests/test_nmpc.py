@@ -188,7 +188,7 @@ def test_preview_csv_and_power(tmp_path):
     assert w.traction_power_w[0] == pytest.approx((1000 - 2000 + 3000) / 3.0)
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,amps\n0,1\n1,2\n")
-    with pytest.raises(ValueError, match="header"):
+    with pytest.raises(ConfigError, match="header"):
         PerfectPreview.from_csv(bad)
 
 
