@@ -240,6 +240,11 @@ def check_fields(obj, where: str) -> None:
     config directly gets the same rules as a YAML file), then its ``check()``."""
     for f in dataclasses.fields(obj):
         _check_value(f, getattr(obj, f.name), join_key(where, f.name))
+    _run_check(obj, where)
+
+
+def _run_check(obj, where: str) -> None:
+    """The dataclass's cross-field rules (``check()``), its message prefixed with ``where``."""
     check = getattr(obj, "check", None)
     if callable(check):
         try:
@@ -274,12 +279,7 @@ def from_mapping(cls, data: dict, where: str, *, moved: dict[str, str] | None = 
         _check_value(f, value, key_where)
         kwargs[name] = value
     obj = cls(**kwargs)
-    check = getattr(obj, "check", None)
-    if callable(check):
-        try:
-            check()
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
+    _run_check(obj, where)
     return obj
 
 

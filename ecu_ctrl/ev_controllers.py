@@ -34,7 +34,7 @@ import numpy as np
 from btms_schema import ConfigError, check_fields, spec
 
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
-from .nmpc_config import MAX_SAMPLE_S
+from .nmpc_config import MAX_SAMPLE_S, check_control_horizon, check_temp_box, control_samples
 from .ev_model import EvModelParams, casadi_step, current_a, step_euler
 from .nmpc import map_status, solver_options
 from .pid import ANTI_WINDUP, PidCore, simc_pi_integrating
@@ -58,9 +58,7 @@ class EvScore:
     soc_bound_weight: float = spec(1e4, range=(0.0, None), doc="rho_SOC")
 
     def check(self) -> None:
-        if not self.temp_min_c < self.temp_max_c:
-            raise ConfigError(f"temp_min_c: {self.temp_min_c} must be below temp_max_c = {self.temp_max_c} "
-                              f"(allowed: < temp_max_c)")
+        check_temp_box(self)
         if not self.soc_min < self.soc_max:
             raise ConfigError(f"soc_min: {self.soc_min} must be below soc_max = {self.soc_max} "
                               f"(allowed: 0 <= soc_min < soc_max <= 1)")
@@ -78,13 +76,11 @@ class EvNmpcConfig(EvScore):
 
     @property
     def n_c(self) -> int:
-        return self.control_horizon if self.control_horizon > 0 else self.horizon
+        return control_samples(self)
 
     def check(self) -> None:
         super().check()
-        if self.control_horizon > self.horizon:
-            raise ConfigError(f"control_horizon: {self.control_horizon} exceeds horizon = {self.horizon} "
-                              f"(allowed: 0..horizon)")
+        check_control_horizon(self)
 
     def validate(self) -> None:
         """The rules of the field metadata and check(), for a config built in code."""

@@ -53,9 +53,14 @@ class PhevScore:
     soft_bound_weight: float = spec(1e4, range=(0.0, None), doc="rho")
 
     def check(self) -> None:
-        if not self.temp_min_c < self.temp_max_c:
-            raise ConfigError(f"temp_min_c: {self.temp_min_c} must be below temp_max_c = {self.temp_max_c} "
-                              f"(allowed: < temp_max_c)")
+        check_temp_box(self)
+
+
+def check_temp_box(cfg) -> None:
+    """The soft state box X = [temp_min_c, temp_max_c] of a PHEV or EV cost."""
+    if not cfg.temp_min_c < cfg.temp_max_c:
+        raise ConfigError(f"temp_min_c: {cfg.temp_min_c} must be below temp_max_c = {cfg.temp_max_c} "
+                          f"(allowed: < temp_max_c)")
 
 
 @dataclass(frozen=True)
@@ -76,13 +81,11 @@ class NmpcConfig(PhevScore):
 
     @property
     def n_c(self) -> int:
-        return self.control_horizon if self.control_horizon > 0 else self.horizon
+        return control_samples(self)
 
     def check(self) -> None:
         super().check()
-        if self.control_horizon > self.horizon:
-            raise ConfigError(f"control_horizon: {self.control_horizon} exceeds horizon = {self.horizon} "
-                              f"(allowed: 0..horizon)")
+        check_control_horizon(self)
         if not self.v_min_mps < self.v_max_mps:
             raise ConfigError(f"v_min_mps: {self.v_min_mps} must be below v_max_mps = {self.v_max_mps} "
                               f"(allowed: (0, v_max_mps))")
@@ -90,6 +93,17 @@ class NmpcConfig(PhevScore):
     def validate(self) -> None:
         """The rules of the field metadata and check(), for a config built in code."""
         check_fields(self, "nmpc")
+
+
+def control_samples(cfg) -> int:
+    """N_c of a PHEV or EV NMPC config (0 means N_c = N_p)."""
+    return cfg.control_horizon if cfg.control_horizon > 0 else cfg.horizon
+
+
+def check_control_horizon(cfg) -> None:
+    if cfg.control_horizon > cfg.horizon:
+        raise ConfigError(f"control_horizon: {cfg.control_horizon} exceeds horizon = {cfg.horizon} "
+                          f"(allowed: 0..horizon)")
 
 
 def fallback_velocity(cfg: NmpcConfig, temp0_c: float, shifted_plan) -> float:

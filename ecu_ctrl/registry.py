@@ -84,9 +84,7 @@ class PidConfig(PhevScore):
 
     def check(self) -> None:
         super().check()
-        if (self.kp is None) != (self.ti_s is None):
-            raise ConfigError("kp: give both kp and ti_s (explicit PI gains) or neither (SIMC rule) "
-                              "(allowed: both or neither)")
+        _check_pi_gains(self)
 
 
 @dataclass(frozen=True)
@@ -143,9 +141,7 @@ class EvPidConfig(EvScore):
 
     def check(self) -> None:
         super().check()
-        if (self.kp is None) != (self.ti_s is None):
-            raise ConfigError("kp: give both kp and ti_s (explicit PI gains) or neither (SIMC rule) "
-                              "(allowed: both or neither)")
+        _check_pi_gains(self)
 
 
 @dataclass(frozen=True)
@@ -165,6 +161,12 @@ class EvRuleBasedConfig(EvScore):
         if not self.on_temp_c < self.off_temp_c:
             raise ConfigError(f"on_temp_c: {self.on_temp_c} must be below off_temp_c = {self.off_temp_c} "
                               f"(allowed: < off_temp_c)")
+
+
+def _check_pi_gains(s) -> None:
+    if (s.kp is None) != (s.ti_s is None):
+        raise ConfigError("kp: give both kp and ti_s (explicit PI gains) or neither (SIMC rule) "
+                          "(allowed: both or neither)")
 
 
 def _check_preview(p) -> None:
