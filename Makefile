@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: install demo test test-host test-vcan vm-setup bench bench-quick clean
+.PHONY: install demo test test-host test-vcan lint vm-setup bench bench-quick clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,12 +18,17 @@ install: $(VENV)/.installed
 demo: install
 	$(PY) -m btms_hil.demo
 
-## The whole suite: host tests, then the real-vcan0 tests (directly, or inside the VM).
+## The whole suite: lint and layering, host tests, then the real-vcan0 tests (directly, or inside the VM).
 test: install
 	bash launch_scripts/test-deps.sh
+	$(MAKE) --no-print-directory lint
 	$(PY) -m pytest -q -m "not vcan"
 	$(MAKE) --no-print-directory test-vcan
 	$(MAKE) --no-print-directory bench-quick
+
+## ruff (pyproject.toml) and the layering rules (banned imports in each package's .ruff.toml)
+lint: install
+	$(VENV)/bin/ruff check .
 
 test-host: install
 	$(PY) -m pytest -q -m "not vcan"
