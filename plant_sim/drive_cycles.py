@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from btms_schema import ConfigError
+
 DATA_DIR = Path(__file__).resolve().parent / "data"
 CYCLE_DIR = DATA_DIR / "cycles"
 ROUTE_PROFILE_CSV = DATA_DIR / "route" / "calgary_vancouver_profile.csv"
@@ -46,9 +48,12 @@ MAX_GRADE = 0.35         # rise/run; steepest public roads are ~0.35
 _TIME_STEP_TOL_S = 1e-6
 
 _REPEAT_RE = re.compile(r"^(\d+)x([a-z0-9_]+)$")
+MAX_REPEATS = 100                 # NxNAME: 100 x Calgary-Vancouver is already 45 days of driving
+MAX_CSV_BYTES = 64 << 20          # a 1 Hz cycle of 10^6 s is ~30 MB
+MAX_CSV_ROWS = 1_000_001
 
 
-class DriveCycleError(ValueError):
+class DriveCycleError(ConfigError):
     """A drive cycle (file or arrays) that violates the 1 Hz / non-negative / finite rules."""
 
 
@@ -109,7 +114,9 @@ class DriveCycle:
         if key == "calgary_vancouver":
             return calgary_vancouver()
         m = _REPEAT_RE.match(key)
-        if m and m.group(2) in cls.names() and int(m.group(1)) >= 1:
+        if m and m.group(2) in cls.names() and not 1 <= int(m.group(1)[:6]) <= MAX_REPEATS:
+            raise DriveCycleError(f"'{key[:40]}': {m.group(1)[:12]} repeats (allowed: 1..{MAX_REPEATS}xNAME)")
+        if m and m.group(2) in cls.names():
             base = cls.load(m.group(2))
             return base.repeat(int(m.group(1)))._replace(name=key)
         if Path(str(name_or_path)).exists():
@@ -126,15 +133,27 @@ class DriveCycle:
         path = Path(path)
         if not path.is_file():
             raise DriveCycleError(f"{path}: drive-cycle file not found")
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
+        if path.stat().st_size > MAX_CSV_BYTES:
+            raise DriveCycleError(f"{path}: larger than {MAX_CSV_BYTES >> 20} MiB (allowed: a 1 Hz cycle of at "
+                                  f"most {MAX_CSV_ROWS - 1} s)")
+        try:
+            text = path.read_text(encoding="utf-8")
+            if "\x00" in text:
+                raise DriveCycleError(f"{path}: binary data (NUL byte); a drive cycle is a UTF-8 CSV")
+            rows = list(csv.reader(text.splitlines()))
+        except UnicodeDecodeError as exc:
+            raise DriveCycleError(f"{path}: not UTF-8 text (byte {exc.start}); a drive cycle is a UTF-8 CSV") from None
+        except csv.Error as exc:
+            raise DriveCycleError(f"{path}: not a CSV file ({exc})") from None
+        if len(rows) > MAX_CSV_ROWS:
+            raise DriveCycleError(f"{path}: {len(rows) - 1} rows (allowed: at most {MAX_CSV_ROWS - 1}, 1 Hz)")
         if not rows:
             raise DriveCycleError(f"{path}: empty file, expected header time_s,speed_mps[,grade[,key_off]]")
         header = [h.strip().lower() for h in rows[0]]
         allowed = (["time_s", "speed_mps"], ["time_s", "speed_mps", "grade"],
                    ["time_s", "speed_mps", "grade", "key_off"])
         if header not in allowed:
-            raise DriveCycleError(f"{path} line 1: header {rows[0]} not one of "
+            raise DriveCycleError(f"{path} line 1: header {rows[0][:6]} not one of "
                                   f"{[','.join(a) for a in allowed]}")
         ncol = len(header)
         data, lines = [], []
@@ -143,11 +162,11 @@ class DriveCycle:
                 continue  # tolerate blank lines (e.g. trailing newline)
             if len(row) != ncol:
                 raise DriveCycleError(f"{path} line {lineno}: expected {ncol} values "
-                                      f"({','.join(header)}), got {len(row)}: {row}")
+                                      f"({','.join(header)}), got {len(row)}: {row[:6]}")
             try:
                 data.append([float(c) for c in row])
             except ValueError:
-                raise DriveCycleError(f"{path} line {lineno}: non-numeric value in {row}") from None
+                raise DriveCycleError(f"{path} line {lineno}: non-numeric value in {row[:6]}") from None
             lines.append(lineno)
         if len(data) < 2:
             raise DriveCycleError(f"{path}: needs at least 2 data rows, got {len(data)}")

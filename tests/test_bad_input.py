@@ -47,6 +47,7 @@ CORPUS = {
     "latin1": ("name: caf\xe9\n".encode("latin-1"), "not UTF-8 text"),
     "huge": ("name: x\n" + "# padding\n" * 200_000, "larger than 1024 KiB"),
     "unknown_cycle": ("cycle: nowhere\n", "cycle: unknown drive cycle 'nowhere'"),
+    "cycle_repeats": ("cycle: 100000000xudds\n", "cycle: '100000000xudds': 100000000 repeats (allowed: 1..100xNAME)"),
     "control_model_missing": ("control_model: no_such_model\n", "control_model: 'no_such_model' is not a packaged "
                                                                 "control model"),
 }
@@ -177,3 +178,21 @@ def test_two_scenarios_with_one_name_are_refused_before_running(tmp_path):
     r = _btms("mil", str(p), str(q), "--out", str(tmp_path / "cmp"), "--quiet")
     assert r.returncode == 2 and "name: 'ok' is given twice" in r.stderr
     assert not (tmp_path / "cmp").exists()
+
+
+@pytest.mark.parametrize("content, needle", [
+    (b"time_s,speed_mps\n0,\xff\xfe\n", "not UTF-8 text"),
+    (b"\x00\x01garbage", "binary data (NUL byte)"),
+    (b"time_s,speed_mps\n0,1\n1,nan\n", "line 3"),
+    (b"time_s,speed_mps\n0,1\n0,2\n", "line 3"),
+    (b"speed,time\n0,1\n", "header"),
+    (b"", "empty file"),
+])
+def test_user_cycle_csv_is_validated(tmp_path, content, needle):
+    (tmp_path / "c.csv").write_bytes(content)
+    p = tmp_path / "s.yaml"
+    p.write_text(GOOD.replace("cycle: udds", "cycle: c.csv"))
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(p)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}: cycle: ") and needle in msg and "\n" not in msg, msg
