@@ -287,8 +287,9 @@ def block_headline(d, hil) -> str:
         text += (f" In the HIL (`benchmarks/hil_results.json`: scenario {hil['scenario']}, {ctrl.get('type')} "
                  f"{ctrl.get('solver', '')} N_p {ctrl.get('horizon', '-')}, {hil['realtime_factor']:g}× real time, "
                  f"{hil['plant_step_s'] * 1e3:g} ms plant step, python-can `virtual`, load average "
-                 f"{_load(hil['load_start'])}) the ECU's turnaround p99 was {h['turnaround_p99_ms']:.2f} ms and the "
-                 f"largest MIL-vs-HIL temperature difference {c['max_abs_temp_diff_k']:.1e} K over "
+                 f"{_load(hil['load_start'])}) the ECU's turnaround p99 was {h['turnaround_p99_ms']:.2f} ms, "
+                 f"{h['plant_overruns']} of {h['plant_steps']} plant steps overran at that load, and the "
+                 f"largest MIL-vs-HIL temperature difference was {c['max_abs_temp_diff_k']:.1e} K over "
                  f"{c['samples']} samples.")
     return wrap(text)
 
