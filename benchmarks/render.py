@@ -53,7 +53,9 @@ def _load(xs):
 
 
 def wrap(text: str) -> str:
-    """Prose at the READMEs' line width (tables are left alone)."""
+    """Prose at the READMEs' line width (tables are left alone); a number keeps its unit
+    on its line (no-break space: textwrap only breaks at ASCII whitespace)."""
+    text = re.sub(r"(\d) (ms|s|K|%|µs|min|A)(?=[\s,.;:)]|$)", "\\1\u00a0\\2", text)
     return textwrap.fill(text, width=96, break_long_words=False, break_on_hyphens=False)
 
 
@@ -155,7 +157,7 @@ def _one(rows, **kw):
 def block_scenarios(d) -> str:
     c = d["currents"]
     mod = [x for x in d["whole"] if x["n"] == 400 and x["solver"] == "fast"]
-    parts = ", ".join(f"{SCEN_LABEL[x['scenario']]} {100 * x['modulating']:.0f} %" for x in mod
+    parts = "; ".join(f"{SCEN_LABEL[x['scenario']]}: {100 * x['modulating']:.0f} %" for x in mod
                       if x["modulating"] is not None)
     return wrap(f"In the committed run the cell currents are UDDS {c['udds_rms_a']:.1f} A rms ({c['udds_steps']} "
             f"samples) and 4×US06 {c['us06x4_rms_a']:.1f} A rms ({c['us06x4_steps']} samples); the converged "
@@ -266,14 +268,14 @@ def block_headline(d, hil) -> str:
 
     def mp(name):
         r = g.get(name)
-        return "-" if r is None else f"{ms3(r['med_s'])} / {ms3(r['p99_s'])} ms"
+        return "-" if r is None else f"{ms3(r['med_s'])} / {ms3(r['p99_s'])} ms (CPU p99 {ms3(r['cpu_p99_s'])} ms)"
 
     us = [x for x in d["whole"] if x["scenario"].startswith("us06x4") and x["n"] == 400 and x["solver"] == "fast"]
     dp = [x for x in d["dp"] if x["scenario"].startswith("us06x4")]
     text = (f"Headline numbers of the full benchmark (`benchmarks/results.json`, {d['started']}; the "
             f"{d['host']['cpus']}-CPU host is shared, load average {_load(d['load_start'])} at the start and "
             f"{_load(d['load_end'])} at the end, so wall times include other processes; N_p = {nmax}, UDDS with "
-            f"w2 = 1, same problem and equal cost for every solver), median / p99 per step: the converged fast "
+            f"w2 = 1, same problem and equal cost for every solver), wall-clock median / p99 per step: the converged fast "
             f"solver {mp('fast')}, RTI {mp('rti')}, CasADi IPOPT multiple shooting {mp('ipopt-ms')}, single "
             f"shooting {mp('ipopt-ss')}, do-mpc {mp('do-mpc')}")
     if us:
