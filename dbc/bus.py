@@ -134,7 +134,9 @@ def rx_stats(bus: can.BusABC) -> RxStats:
     interfaces expose no drop counter (``None``): python-can's virtual bus has an unbounded
     queue and drops nothing."""
     sock = _raw_socket(bus)
-    kernel = bool(getattr(bus, "_is_filtered", False)) and sock is not None
+    # python-can marks a socketcan bus _is_filtered even for "no filters" (it installs a
+    # match-all filter then): the kernel filters only when filters were given
+    kernel = bool(getattr(bus, "filters", None)) and bool(getattr(bus, "_is_filtered", False)) and sock is not None
     if sock is None:
         return RxStats(type(bus).__name__, False, None, None)
     return RxStats("socketcan", kernel, sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF),

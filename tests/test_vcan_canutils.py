@@ -353,6 +353,9 @@ def test_candump_log_of_the_clean_run_decodes_with_valid_counters_crcs_and_cycle
           f"largest step lateness per DIAG cycle {max(d['StepJitterMax'] for d in diag):.2f} ms")
     assert report.ok, report.summary()
     for name, m in report.messages.items():
+        if name == "ECU_FAN_COMMAND_MAC":         # the optional SecOC profile: off in this run
+            assert m.frames == 0
+            continue
         assert m.frames >= CLEAN_END_S * 1000 / DB.get_message_by_name(name).cycle_time - 1, (name, m)
         assert m.accepted == m.frames, (name, m)
         assert m.cycle_max_s < 3 * m.expected_cycle_s, f"{name}: a gap of {m.cycle_max_s * 1e3:.1f} ms"
