@@ -25,6 +25,7 @@ import hashlib
 import itertools
 import json
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -208,12 +209,17 @@ def git_commit() -> str:
 
 def run_one(data: dict, base_dir: str, out_dir: str, scenario_name: str) -> dict:
     """One campaign run in a worker: MIL on the scenario, the summary as a flat row."""
+    import numpy as np
+
     from .mil import run_mil
 
     scn = scenario_from_mapping({**data, "name": scenario_name}, scenario_name, base_dir)
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_mil(scn, out_dir, progress=False)
     row = {k: v for k, v in res.summary.items() if isinstance(v, (int, float, str, bool))}
+    ta = res.record.column("turnaround_s")
+    ta = ta[np.isfinite(ta)]
+    row["turnaround_mean_ms"] = float(ta.mean()) * 1e3 if ta.size else math.nan   # the thesis's TA (Table 5.1)
     row["run_wall_s"] = time.perf_counter() - t0
     row["run_cpu_s"] = time.process_time() - c0     # wall >> cpu: the worker waited for a core
     row["worker_pid"] = os.getpid()
