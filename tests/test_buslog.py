@@ -17,7 +17,7 @@ import pytest
 
 from btms_schema import ConfigError
 from dbc.buslog import FORMATS, check_bus_log_path, export_mdf, open_bus_logger
-from dbc.codec import DEFAULT_DBC_PATH
+from dbc.codec import DEFAULT_DBC_PATH, check_log
 
 SCENARIO = """\
 name: buslog
@@ -79,6 +79,9 @@ def test_each_format_round_trips_the_frames(run, tmp_path, suffix):
     err = np.abs(t_back - t_src).max()
     print(f"{suffix}: {len(back)} frames, max |dt| = {err:.3g} s")
     assert err < 1e-6
+    # the rig's own report check (hil.write_report) reads every format like the candump log
+    src, got = check_log(run[0] / "bus.log", realtime_factor=20.0), check_log(path, realtime_factor=20.0)
+    assert got.frames == src.frames and got.ok == src.ok and got.problems() == src.problems()
 
 
 def test_mf4_needs_the_channel_stamp(run, tmp_path):
