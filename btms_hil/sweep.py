@@ -17,6 +17,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from btms_schema import ConfigError
+
 from .mil import run_mil
 from .progress import Progress
 from .scenario import Scenario, load_scenario
@@ -52,16 +54,41 @@ def _ipopt_affordable(cycle: str, horizon: int) -> bool:
     return steps * horizon <= 2400 * 50
 
 
+def _row_scenario(base: Scenario, i: int, row, solver: str | None, duration_s: float):
+    (cycle, horizon, w1, w2, vmax), _ = row
+    algo = solver or ("ipopt" if _ipopt_affordable(cycle, horizon) else "fast")
+    ctrl = {"type": "nmpc", "solver": algo, "horizon": int(horizon), "lam": float(w1), "gam": float(w2),
+            "v_max_mps": float(vmax)}
+    return algo, replace(base, name=f"{i + 1:02d}_{cycle}_N{horizon}_w{w1}_{w2}_V{vmax}_{algo}", cycle=cycle,
+                         controller=ctrl, duration_s=duration_s)
+
+
+def run_sweep_dask(base: Scenario, rows, solver: str | None, out_dir: Path, duration_s: float = 0.0,
+                   progress: bool = True, *, workers: int | None = None, scheduler: str | None = None):
+    """The rows of :func:`run_sweep` as parallel MIL runs on Dask (btms_hil.campaign)."""
+    from .campaign import run_scenarios
+
+    built = [_row_scenario(base, i, row, solver, duration_s) for i, row in enumerate(rows)]
+    outcomes = run_scenarios([scn for _, scn in built], out_dir, workers=workers, scheduler=scheduler,
+                             progress=progress, label="sweep (Table 5.1)")
+    results = []
+    for ((cycle, horizon, w1, w2, vmax), thesis_ta), (algo, _), s in zip(rows, built, outcomes):
+        results.append({
+            "algorithm": algo, "cycle": cycle, "turnaround_mean_s": s["turnaround_mean_ms"] / 1e3,
+            "turnaround_p99_s": s["turnaround_p99_ms"] / 1e3, "thesis_turnaround_s": thesis_ta,
+            "horizon_s": horizon, "w1": w1, "w2": w2, "v_max_mps": vmax, "peak_temp_c": s["peak_temp_c"],
+            "time_above_40_s": s["time_above_limit_s"], "fan_effort_m2ps": s["fan_effort_m2ps"],
+            "wall_s": s["wall_s"],
+        })
+    return results
+
+
 def run_sweep(base: Scenario, rows, solver: str | None, out_dir: Path, duration_s: float = 0.0,
               progress: bool = True):
     results = []
     bar = Progress(len(rows), "sweep (Table 5.1)", enabled=progress)
     for i, ((cycle, horizon, w1, w2, vmax), thesis_ta) in enumerate(rows):
-        algo = solver or ("ipopt" if _ipopt_affordable(cycle, horizon) else "fast")
-        ctrl = {"type": "nmpc", "solver": algo, "horizon": int(horizon), "lam": float(w1), "gam": float(w2),
-                "v_max_mps": float(vmax)}
-        scn = replace(base, name=f"{i + 1:02d}_{cycle}_N{horizon}_w{w1}_{w2}_V{vmax}_{algo}", cycle=cycle,
-                      controller=ctrl, duration_s=duration_s)
+        algo, scn = _row_scenario(base, i, ((cycle, horizon, w1, w2, vmax), thesis_ta), solver, duration_s)
         res = run_mil(scn, out_dir / scn.name, progress=False)
         ta = res.record.column("turnaround_s")
         s = res.summary
@@ -99,10 +126,19 @@ def main(argv=None) -> int:
                     help="use this solver for every row (default: ipopt where affordable, else fast)")
     ap.add_argument("--quick", action="store_true", help="three rows, first 300 s of each cycle")
     ap.add_argument("--out", default=None, help="output folder (default runs/<time>_sweep)")
+    ap.add_argument("--workers", type=int, help="run the rows in parallel on a Dask LocalCluster of N processes")
+    ap.add_argument("--scheduler", help="run the rows on an existing Dask cluster (tcp://HOST:8786)")
     args = ap.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: {args.workers} (allowed: >= 1)")
     base = load_scenario(args.base)
     out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_sweep")
-    results = run_sweep(base, table_rows(args.quick), args.solver, out, duration_s=300.0 if args.quick else 0.0)
+    duration = 300.0 if args.quick else 0.0
+    if args.workers or args.scheduler:
+        results = run_sweep_dask(base, table_rows(args.quick), args.solver, out, duration_s=duration,
+                                 workers=args.workers, scheduler=args.scheduler)
+    else:
+        results = run_sweep(base, table_rows(args.quick), args.solver, out, duration_s=duration)
     text = format_table(results)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table_5_1.txt").write_text(text + "\n")

@@ -87,3 +87,20 @@ def test_a_bad_matrix_key_is_one_line_and_exit_2_before_anything_runs(tmp_path, 
     assert r.stderr.count("\n") == 1, r.stderr
     assert __import__("re").match(line, r.stderr), r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_sweep_rows_on_dask_equal_the_serial_sweep(tmp_path):
+    from btms_hil.sweep import run_sweep, run_sweep_dask
+
+    base = load_scenario("udds_nmpc")
+    rows = [(("udds", 10, 10, 0, 24), 0.0), (("us06", 10, 10, 0, 50), 0.0)]
+    serial = run_sweep(base, rows, "fast", tmp_path / "serial", duration_s=120.0, progress=False)
+    parallel = run_sweep_dask(base, rows, "fast", tmp_path / "dask", duration_s=120.0, progress=False, workers=2)
+    assert len(parallel) == len(serial) == 2
+    for a, b in zip(serial, parallel):
+        for key in ("algorithm", "cycle", "horizon_s", "w1", "w2", "v_max_mps"):
+            assert a[key] == b[key]
+        for key in ("peak_temp_c", "time_above_40_s", "fan_effort_m2ps"):
+            assert math.isclose(a[key], b[key], rel_tol=0, abs_tol=1e-12), key
+    assert serial[0]["fan_effort_m2ps"] != serial[1]["fan_effort_m2ps"]    # the rows differ
+    assert (tmp_path / "dask" / "01_udds_N10_w10_0_V24_fast" / "timeseries.csv").is_file()
