@@ -30,6 +30,15 @@ SETUP = (("ip", "link", "set", "lo", "up"),
          ("ip", "route", "add", "224.0.0.0/4", "dev", "lo"))
 
 
+#: set in the payload's environment: the process is inside a namespace made by this module
+ENV_MARK = "BTMS_NETNS"
+
+
+def inside() -> bool:
+    """True in a command started by :func:`netns_argv` (and its children)."""
+    return os.environ.get(ENV_MARK) == "1"
+
+
 def unavailable() -> str | None:
     """Why a private network namespace cannot be made here, or None if it can."""
     for tool in ("unshare", "ip"):
@@ -64,6 +73,7 @@ def _inside(command: list[str]) -> int:
         if r.returncode:
             print(f"netns: {' '.join(step)} failed: {r.stderr.strip()}", file=sys.stderr)
             return 1
+    os.environ[ENV_MARK] = "1"          # a launcher run inside knows not to re-enter a namespace
     os.execvp(command[0], command)      # the payload replaces this process (signals reach it)
     return 127
 

@@ -26,6 +26,8 @@ group, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 def dev():     # /proc/net/dev is the reader's namespace (/sys/class/net would be the host's)
     rows = [l.split(":", 1) for l in Path("/proc/net/dev").read_text().splitlines()[2:]]
     return {name.strip(): int(v.split()[9]) for name, v in rows}
+import os
+assert os.environ.get("BTMS_NETNS") == "1"
 links = sorted(dev())
 tx = lambda: dev()["lo"]
 recorder = subprocess.Popen([sys.executable, "-c", f"""
