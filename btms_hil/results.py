@@ -74,6 +74,7 @@ def summarize(rec: RunRecord, closed_loop_cost: float = math.nan) -> dict:
         "final_soc": float(soc[-1]) if np.isfinite(soc[-1]) else math.nan,
         "closed_loop_cost": float(closed_loop_cost),
         "fallback_samples": int(np.nansum(rec.column("fallback"))),
+        "turnaround_mean_ms": float(ta.mean()) * 1e3 if ta.size else math.nan,   # the thesis's TA (Table 5.1)
         "turnaround_p50_ms": _pct(ta, 50) * 1e3,
         "turnaround_p99_ms": _pct(ta, 99) * 1e3,
         "turnaround_max_ms": float(np.max(ta)) * 1e3 if ta.size else math.nan,
