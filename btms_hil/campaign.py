@@ -206,13 +206,6 @@ def run_one(data: dict, base_dir: str, out_dir: str, scenario_name: str) -> dict
     return row
 
 
-def scenario_mapping(scn: Scenario) -> dict:
-    """A loaded scenario as its YAML mapping again (what a worker rebuilds and validates)."""
-    from dataclasses import asdict, fields
-
-    return {f.name: copy.deepcopy(asdict(scn)[f.name]) for f in fields(Scenario) if not f.metadata.get("internal")}
-
-
 def run_scenarios(scenarios: list[Scenario], out: str | Path, *, scheduler: str | None = None,
                   workers: int | None = None, progress: bool = True, label: str = "runs") -> list[dict]:
     """MIL runs of loaded scenarios on Dask, one row per scenario in the given order; each
@@ -223,7 +216,7 @@ def run_scenarios(scenarios: list[Scenario], out: str | Path, *, scheduler: str 
     from dask.distributed import as_completed
 
     try:
-        futures = {client.submit(run_one, scenario_mapping(s), s.base_dir, str((out / s.name).resolve()), s.name,
+        futures = {client.submit(run_one, s.mapping(), s.base_dir, str((out / s.name).resolve()), s.name,
                                  pure=False): i for i, s in enumerate(scenarios)}
         rows: list[dict | None] = [None] * len(scenarios)
         bar = Progress(len(scenarios), label, enabled=progress)
