@@ -73,6 +73,12 @@ def cmd_identify(args) -> int:
     return identify_main(args.rest)
 
 
+def cmd_calibrate(args) -> int:
+    from .calibrate import main as calibrate_main
+
+    return calibrate_main(args.rest)
+
+
 def cmd_demo(args) -> int:
     from .demo import main as demo_main
 
@@ -102,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("ecu", cmd_ecu, "the ECU process alone"),
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
+            ("calibrate", cmd_calibrate, "re-derive the 'thesis' plant parameter set from eq. 3.21"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
@@ -113,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
-               "identify": cmd_identify, "demo": cmd_demo}
+               "identify": cmd_identify, "demo": cmd_demo, "calibrate": cmd_calibrate}
 
 
 def main(argv=None) -> int:

@@ -1,33 +1,47 @@
-"""Identify the ECU's control-oriented model against the high-fidelity plant (thesis 3.1.5).
+"""Identify the ECU's control-oriented model (thesis 3.1.5) against our plant or a recorded run.
+
+Against the built-in plant (``btms identify [--parameters thesis|public]``):
 
 1. Record: the high-fidelity plant is driven over the concatenated UDDS + FTP-75 + US06
-   load currents with a fan-velocity excitation that covers [0, V_max] (random levels
-   held 60-300 s), sampled at 1 s: time_s, current_a, velocity_mps, inlet_temp_c,
-   module_temp_c -> ``identification_data.csv``.  That file is all the ECU side sees
-   (``ecu_ctrl.identification`` reads recorded runs; it never imports the plant).
-2. Fit eq. 3.19 by least squares of eq. 3.20 (three parameters and the exponent m; and the
-   five-parameter variant with the fan-off branch).  m is fitted by default because our
-   plant's conductance is forced convection in parallel with the fan-off path, which no
-   single Zukauskas exponent describes (``--fixed-m`` keeps m = 0.6).
-3. Validate per cycle (FTP-75, UDDS, US06, each with its own excitation): relative
-   error of eq. 3.22, printed next to the thesis's 0.474 %, 0.776 %, 1.56 %.
-4. Write the fitted parameters to a YAML file the ECU loads (scenario key
-   ``control_model``).
+   load currents (the thesis's combined input) with a fan-velocity excitation, random
+   levels held 60-300 s, log-uniform in [v_min, v_max] (default 2-120 m/s, the range the
+   thesis's findings use), sampled at 1 s -> ``identification_data.csv``.  That file is all
+   the ECU side sees (``ecu_ctrl.identification`` reads recordings; it never imports the plant).
+2. Fit eq. 3.19 by least squares of eq. 3.20: A1, A2, A3 with m fixed at 0.6 (the thesis's
+   procedure; ``--fit-m`` frees m).  Standard errors from the Jacobian; a parameter the data
+   cannot determine (A3: exp(A3/V) is within 0.3 % of 1 for V >= 2 m/s at the thesis's value)
+   is held at the thesis's value and its 95 % profile interval is reported.
+3. Validate on HWFET, a cycle not in the fit (and per training cycle, eq. 3.22, next to the
+   thesis's 0.474 %, 0.776 %, 1.56 %); compare the plant's cooling rate over V with the model's.
+4. Write ``control_model.yaml`` (scenario key ``control_model``), ``identification.json`` and
+   ``identification.png`` (cooling rate over V; temperature error over time).
+
+From a recorded run (``btms identify --from RUN_DIR_OR_CSV``): a MIL run's timeseries.csv, a
+HIL run's plant.csv, or any CSV with the columns time_s, current_a, (fan_)velocity_mps,
+inlet_temp_c, module_temp_c - so the control model can be fitted to a plant that is not ours.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from btms_schema import ConfigError
 from plant_sim.config import PlantConfig
 from plant_sim.drive_cycles import DriveCycle
 from plant_sim.plant import PhevPlant
 
 THESIS_ERROR_PCT = {"ftp75": 0.474, "udds": 0.776, "us06": 1.56}
 COLUMNS = ("time_s", "current_a", "velocity_mps", "inlet_temp_c", "module_temp_c")
+TRAIN_CYCLES = ("udds", "ftp75", "us06")
+VALIDATION_CYCLE = "hwfet"
+#: fan velocities at which plant and model cooling rates are compared (m/s)
+RATE_GRID_MPS = (5.0, 10.0, 24.0, 50.0, 80.0, 120.0)
+DEFAULT_V_RANGE = (2.0, 120.0)
 
 
 def concatenate(cycles: list[DriveCycle], name: str) -> DriveCycle:
@@ -44,23 +58,25 @@ def concatenate(cycles: list[DriveCycle], name: str) -> DriveCycle:
                       source="concatenated: " + " + ".join(c.name for c in cycles))
 
 
-def fan_excitation(n: int, v_max_mps: float, seed: int, p_off: float = 0.15) -> np.ndarray:
-    """Piecewise-constant random fan velocities (1 Hz) covering [0, v_max]: levels uniform in
-    [1, v_max] (log-spaced emphasis on low speeds, where h changes fastest), off with p_off."""
+def fan_excitation(n: int, v_max_mps: float, seed: int, p_off: float = 0.0,
+                   v_min_mps: float = 1.0) -> np.ndarray:
+    """Piecewise-constant random fan velocities (1 Hz): levels log-uniform in [v_min, v_max]
+    (emphasis on low speeds, where h changes fastest) held 60-300 s, off with p_off."""
     rng = np.random.default_rng(seed)
     out = np.empty(n)
     k = 0
     while k < n:
         hold = int(rng.integers(60, 301))
-        level = 0.0 if rng.random() < p_off else float(np.exp(rng.uniform(np.log(1.0), np.log(v_max_mps))))
+        level = 0.0 if rng.random() < p_off else float(np.exp(rng.uniform(np.log(v_min_mps), np.log(v_max_mps))))
         out[k:k + hold] = level
         k += hold
     return out
 
 
-def record(cycle: DriveCycle, velocity_mps: np.ndarray, plant_cfg: PlantConfig) -> dict[str, np.ndarray]:
+def record(cycle: DriveCycle, velocity_mps: np.ndarray, plant_cfg: PlantConfig,
+           parameter_set=None) -> dict[str, np.ndarray]:
     """Drive the high-fidelity plant open loop with the given fan profile; 1 s samples."""
-    plant = PhevPlant(plant_cfg, cycle)
+    plant = PhevPlant(plant_cfg, cycle, parameter_set=parameter_set)
     n = int(plant.duration_s)
     out = {c: np.empty(n) for c in COLUMNS}
     for k in range(n):
@@ -81,50 +97,243 @@ def write_csv(data: dict[str, np.ndarray], path: Path) -> Path:
     return path
 
 
-def run_identification(out_dir: Path, v_max_mps: float = 24.0, plant_cfg: PlantConfig | None = None,
-                       seed: int = 1, fit_m: bool = True, verbose: bool = True) -> dict:
-    """Steps 1-4 above; returns the parameters and the per-cycle errors."""
+def to_recording(data: dict[str, np.ndarray]):
+    from ecu_ctrl.identification import Recording
+
+    return Recording(*(data[c] for c in COLUMNS))
+
+
+def training_recording(plant_cfg: PlantConfig, seed: int = 1, v_range=DEFAULT_V_RANGE, parameter_set=None):
+    """The thesis's identification input: UDDS + FTP-75 + US06 currents, fan excitation."""
+    cyc = concatenate([DriveCycle.load(c) for c in TRAIN_CYCLES], "+".join(TRAIN_CYCLES))
+    return record(cyc, fan_excitation(len(cyc), v_range[1], seed, v_min_mps=v_range[0]), plant_cfg, parameter_set)
+
+
+def plant_cooling_rate(plant_cfg: PlantConfig, velocities, parameter_set=None) -> np.ndarray:
+    """The plant's cooling rate Q_tf / (C (T - T_in)) in 1/s at T = 30, T_in = 25 degC, per V."""
+    plant = PhevPlant(plant_cfg, DriveCycle.load("udds"), parameter_set=parameter_set)
+    th = plant.thermal
+    return np.array([th.conductance_wpk(v) / th.heat_capacity_jpk for v in velocities])
+
+
+def model_cooling_rate(params, velocities) -> np.ndarray:
+    """The control model's cooling rate -d(dT/dt)/dT at I = 0 (1/s), per V."""
+    from ecu_ctrl.control_model import temp_rate
+
+    v = np.asarray(velocities, dtype=float)
+    return temp_rate(0.0, v, 0.0, 0.0, params) - temp_rate(1.0, v, 0.0, 0.0, params)
+
+
+def identify_thesis_procedure(plant_cfg: PlantConfig, seed: int = 1, v_range=DEFAULT_V_RANGE,
+                              parameter_set=None, fit_m: bool = False):
+    """A1-A3 (m = 0.6 unless fit_m) fitted on the combined currents; returns (FitResult, data)."""
     from ecu_ctrl import identification as ident
+
+    data = training_recording(plant_cfg, seed, v_range, parameter_set)
+    return ident.fit_control_model(to_recording(data), "three", fit_m=fit_m), data
+
+
+def _plot(path: Path, velocities, plant_rate, model_rate, thesis_rate, traces) -> Path | None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    a.plot(velocities, np.asarray(plant_rate) * 1e3, "o-", label="plant")
+    a.plot(velocities, np.asarray(model_rate) * 1e3, "s--", label="identified model")
+    a.plot(velocities, np.asarray(thesis_rate) * 1e3, ":", label="thesis eq. 3.21")
+    a.set_xlabel("fan velocity V (m/s)")
+    a.set_ylabel("cooling rate (1e-3 1/s)")
+    a.legend()
+    a.grid(alpha=0.3)
+    for name, (t, err) in traces.items():
+        b.plot(np.asarray(t) / 60.0, err, label=name, lw=0.8)
+    b.set_xlabel("time (min)")
+    b.set_ylabel("model - plant (K)")
+    b.legend()
+    b.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_identification(out_dir: Path, plant_cfg: PlantConfig | None = None, seed: int = 1,
+                       fit_m: bool = False, v_range=DEFAULT_V_RANGE, verbose: bool = True) -> dict:
+    """Steps 1-4 above; returns the result dict also written to identification.json."""
+    from ecu_ctrl import identification as ident
+    from ecu_ctrl.control_model import ControlModelParams
 
     cfg = plant_cfg or PlantConfig(initial_soc=0.85)
     out_dir.mkdir(parents=True, exist_ok=True)
-    train_cycle = concatenate([DriveCycle.load(c) for c in ("udds", "ftp75", "us06")], "udds+ftp75+us06")
-    train = record(train_cycle, fan_excitation(len(train_cycle), v_max_mps, seed), cfg)
-    train_csv = write_csv(train, out_dir / "identification_data.csv")
-    fits = {}
-    for variant in ("three", "five"):
-        fits[variant] = ident.fit_from_csv(train_csv, variant=variant, fit_m=fit_m)
-    rows = []
-    for i, name in enumerate(("ftp75", "udds", "us06")):
+    res, train = identify_thesis_procedure(cfg, seed, v_range, fit_m=fit_m)
+    write_csv(train, out_dir / "identification_data.csv")
+    params = res.params
+    traces, val_rows = {}, []
+    rng_seed = seed + 100
+    for i, name in enumerate(TRAIN_CYCLES + (VALIDATION_CYCLE,)):
         cyc = DriveCycle.load(name)
-        val = record(cyc, fan_excitation(len(cyc), v_max_mps, seed + 100 + i), cfg)
-        val_csv = write_csv(val, out_dir / f"validation_{name}.csv")
-        errs = {v: ident.validation_error_pct(fits[v], val_csv) for v in fits}
-        rows.append((name, errs["three"], errs["five"], THESIS_ERROR_PCT[name]))
-    fits["three"].save(out_dir / "control_model.yaml")
-    fits["five"].save(out_dir / "control_model_5p.yaml")
-    table = ["cycle    3-param err %  5-param err %  thesis (3-param) %",
-             "-------  -------------  -------------  ------------------"]
-    table += [f"{n:<7}  {e3:13.3f}  {e5:13.3f}  {th:18.3f}" for n, e3, e5, th in rows]
-    text = "\n".join(table)
-    (out_dir / "identification.txt").write_text(
-        text + "\n\nthree-parameter fit: " + repr(fits["three"]) + "\nfive-parameter fit:  " + repr(fits["five"]) + "\n")
+        val = record(cyc, fan_excitation(len(cyc), v_range[1], rng_seed + i, v_min_mps=v_range[0]), cfg)
+        write_csv(val, out_dir / f"validation_{name}.csv")
+        rec = to_recording(val)
+        sim = ident.simulate(params, rec.time_s, rec.current_a, rec.velocity_mps, rec.inlet_temp_c,
+                             rec.module_temp_c[0])
+        err = sim - rec.module_temp_c
+        traces[name] = (rec.time_s, err)
+        val_rows.append({"cycle": name, "in_fit": name in TRAIN_CYCLES,
+                         "error_pct": ident.relative_error_pct(sim, rec.module_temp_c),
+                         "max_abs_error_k": float(np.max(np.abs(err))),
+                         "thesis_error_pct": THESIS_ERROR_PCT.get(name)})
+    vg = np.asarray(RATE_GRID_MPS)
+    plant_rate = plant_cooling_rate(cfg, vg)
+    model_rate = model_cooling_rate(params, vg)
+    thesis_rate = model_cooling_rate(ControlModelParams(), vg)
+    params.save(out_dir / "control_model.yaml")
+    result = {
+        "plant": {"parameters": cfg.parameters, "model": cfg.model},
+        "procedure": {"cycles": list(TRAIN_CYCLES), "fan_range_mps": list(v_range), "seed": seed,
+                      "m": "fitted" if fit_m else "fixed at 0.6"},
+        "params": {n: getattr(params, n) for n in ("a1", "a2", "a3", "m")},
+        "stderr": res.stderr, "fixed": res.fixed, "interval": _interval_json(res.interval),
+        "rmse_k": res.rmse_k, "validation": val_rows,
+        "cooling_rate": [{"velocity_mps": float(v), "plant_per_s": float(p), "model_per_s": float(m),
+                          "thesis_per_s": float(t), "model_vs_plant_pct": float(100 * (m / p - 1)),
+                          "plant_vs_thesis_pct": float(100 * (p / t - 1))}
+                         for v, p, m, t in zip(vg, plant_rate, model_rate, thesis_rate)],
+    }
+    (out_dir / "identification.json").write_text(json.dumps(result, indent=2) + "\n")
+    png = _plot(out_dir / "identification.png", vg, plant_rate, model_rate, thesis_rate, traces)
     if verbose:
-        print(text)
-        print(f"\nthree-parameter fit: {fits['three']}\nfive-parameter fit:  {fits['five']}")
-        print(f"wrote {out_dir}/control_model.yaml (ECU: scenario key control_model)")
-    return {"params": fits, "errors": rows}
+        print(format_result(result, res))
+        print(f"wrote {out_dir}/control_model.yaml (ECU: scenario key control_model), identification.json"
+              + (f", {png.name}" if png else ""))
+    return {"fit": res, "result": result}
+
+
+def _interval_json(interval: dict) -> dict:
+    """Profile intervals for JSON: an unbounded end is null."""
+    return {k: [x if math.isfinite(x) else None for x in v] for k, v in interval.items()}
+
+
+def format_result(result: dict, res) -> str:
+    lines = [f"plant parameters: {result['plant']['parameters']}; fit: {result['procedure']}", res.report(),
+             f"  rmse {result['rmse_k']:.4f} K", "",
+             "cycle    in fit  err %   max |err| K  thesis %"]
+    for r in result["validation"]:
+        th = f"{r['thesis_error_pct']:.3f}" if r["thesis_error_pct"] is not None else "-"
+        lines.append(f"{r['cycle']:<8} {'yes' if r['in_fit'] else 'no':<6} {r['error_pct']:6.3f}  "
+                     f"{r['max_abs_error_k']:11.3f}  {th}")
+    lines += ["", "V m/s   plant 1/s   model 1/s   eq.3.21 1/s  model-plant %  plant-eq.3.21 %"]
+    for r in result["cooling_rate"]:
+        lines.append(f"{r['velocity_mps']:5.0f}  {r['plant_per_s']:.4e}  {r['model_per_s']:.4e}  "
+                     f"{r['thesis_per_s']:.4e}  {r['model_vs_plant_pct']:13.1f}  {r['plant_vs_thesis_pct']:15.1f}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- recorded runs
+_ALIASES = {"velocity_mps": ("velocity_mps", "fan_velocity_mps")}
+
+
+def load_run(path: str | Path, sample_s: float = 1.0):
+    """A Recording from a run folder (MIL timeseries.csv or HIL plant.csv) or a CSV file.
+
+    Rows faster than ``sample_s`` are aggregated per interval: temperature at the interval's
+    start, current as its RMS with the mean's sign (Joule heat is I^2), fan velocity mean."""
+    import csv
+
+    from ecu_ctrl.identification import Recording
+
+    path = Path(path)
+    if path.is_dir():
+        for name in ("timeseries.csv", "plant.csv"):
+            if (path / name).is_file():
+                path = path / name
+                break
+        else:
+            raise ConfigError(f"{path}: no timeseries.csv (MIL) or plant.csv (HIL) in the run folder")
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read recording ({exc.strerror})") from None
+    if not rows:
+        raise ConfigError(f"{path}: empty recording")
+    cols = {}
+    for c in COLUMNS:
+        for alias in _ALIASES.get(c, (c,)):
+            if alias in rows[0]:
+                try:
+                    cols[c] = np.array([float(r[alias]) for r in rows])
+                except (TypeError, ValueError):
+                    raise ConfigError(f"{path}: {alias}: non-numeric value") from None
+                break
+        else:
+            raise ConfigError(f"{path}: recording lacks column {c} (allowed names: "
+                              f"{', '.join(_ALIASES.get(c, (c,)))})")
+    t = cols["time_s"]
+    if t.size > 1 and np.median(np.diff(t)) < 0.999 * sample_s:
+        k = np.floor((t - t[0]) / sample_s + 1e-9).astype(int)
+        starts = np.flatnonzero(np.r_[True, np.diff(k) > 0])
+        ends = np.r_[starts[1:], t.size]
+        agg = {c: np.empty(starts.size) for c in COLUMNS}
+        for j, (a, b) in enumerate(zip(starts, ends)):
+            i = cols["current_a"][a:b]
+            agg["time_s"][j] = t[a]
+            agg["module_temp_c"][j] = cols["module_temp_c"][a]
+            agg["inlet_temp_c"][j] = cols["inlet_temp_c"][a]
+            agg["current_a"][j] = math.copysign(math.sqrt(float(np.mean(i * i))), float(np.mean(i)))
+            agg["velocity_mps"][j] = float(np.mean(cols["velocity_mps"][a:b]))
+        cols = agg
+    return Recording(*(cols[c] for c in COLUMNS))
+
+
+def run_from_recording(src: Path, out_dir: Path, fit_m: bool = False, verbose: bool = True) -> dict:
+    """Fit the control model to a recorded run; writes control_model.yaml + identification.json."""
+    from ecu_ctrl import identification as ident
+
+    rec = load_run(src)
+    res = ident.fit_control_model(rec, "three", fit_m=fit_m)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    res.params.save(out_dir / "control_model.yaml")
+    v = rec.velocity_mps[rec.velocity_mps > 0]
+    result = {"source": str(src), "samples": int(rec.time_s.size),
+              "fan_range_mps": [float(v.min()), float(v.max())] if v.size else None,
+              "params": {n: getattr(res.params, n) for n in ("a1", "a2", "a3", "m")},
+              "stderr": res.stderr, "fixed": res.fixed,
+              "interval": _interval_json(res.interval),
+              "rmse_k": res.rmse_k, "error_pct": res.error_pct}
+    (out_dir / "identification.json").write_text(json.dumps(result, indent=2) + "\n")
+    if verbose:
+        print(f"{src}: {rec.time_s.size} samples, fan {result['fan_range_mps']} m/s\n{res.report()}\n"
+              f"  rmse {res.rmse_k:.4f} K, eq. 3.22 error {res.error_pct:.3f} %")
+        if v.size and (v.max() / max(v.min(), 1e-9) < 2.0):
+            print("  note: the fan barely varied in this run, so A2's speed dependence is extrapolated")
+        print(f"wrote {out_dir}/control_model.yaml, identification.json")
+    return {"fit": res, "result": result}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="btms identify", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/identification", help="output folder")
-    ap.add_argument("--v-max", type=float, default=24.0, help="excitation range of the fan (m/s)")
+    ap.add_argument("--parameters", default="public", choices=("public", "thesis"),
+                    help="plant parameter set to identify against (default public)")
+    ap.add_argument("--from", dest="source", metavar="RUN", help="fit to a recorded run (folder or CSV) instead")
+    ap.add_argument("--v-min", type=float, default=DEFAULT_V_RANGE[0], help="excitation: lowest fan level (m/s)")
+    ap.add_argument("--v-max", type=float, default=DEFAULT_V_RANGE[1], help="excitation: highest fan level (m/s)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--fixed-m", action="store_true",
-                    help="keep the exponent m at 0.6 (Zukauskas, Re 1e3-2e5) instead of fitting it")
+    ap.add_argument("--fit-m", action="store_true", help="fit the exponent m too (default: fixed at 0.6)")
     args = ap.parse_args(argv)
-    run_identification(Path(args.out), args.v_max, seed=args.seed, fit_m=not args.fixed_m)
+    if not 0 < args.v_min < args.v_max:
+        print(f"btms identify: --v-min/--v-max: need 0 < v_min < v_max (got {args.v_min}, {args.v_max})",
+              file=sys.stderr)
+        return 2
+    if args.source:
+        run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m)
+    else:
+        run_identification(Path(args.out), PlantConfig(parameters=args.parameters, initial_soc=0.85),
+                           args.seed, args.fit_m, (args.v_min, args.v_max))
     return 0
 
 

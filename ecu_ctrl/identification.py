@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -126,6 +126,13 @@ def relative_error_pct(model_temp, valid_temp) -> float:
     return float(np.mean(np.abs(m - v) / np.abs(v)) * 100.0)
 
 
+#: a parameter whose relative standard error exceeds this is "not determined by the data"
+UNDETERMINED_REL_SE = 0.5
+#: ratio bounds of the free parameters (to the initial guess): they only keep the signs of
+#: eq. 3.21 (A1, A2, A4 > 0, A3 < 0); a fit that ends near one is not a result (see below)
+RATIO_BOUNDS = (1e-6, 1e6)
+
+
 @dataclass
 class FitResult:
     params: ControlModelParams
@@ -135,6 +142,25 @@ class FitResult:
     success: bool
     message: str
     nfev: int
+    #: standard errors of the free parameters (physical units), s^2 (J^T J)^-1 at the optimum
+    stderr: dict = field(default_factory=dict)
+    #: parameters held fixed and why ("by request", "not determinable: ...")
+    fixed: dict = field(default_factory=dict)
+    #: 95 % profile-likelihood interval of a parameter the data do not determine (lo, hi)
+    interval: dict = field(default_factory=dict)
+
+    def report(self) -> str:
+        lines = []
+        for n in ("a1", "a2", "a3", "m", "a4"):
+            v = getattr(self.params, n)
+            if n in self.stderr:
+                se = self.stderr[n]
+                lines.append(f"  {n} = {v:.6g} +- {se:.3g} (1 s.e., {100 * se / abs(v):.2f} %)")
+            elif n in self.fixed:
+                iv = self.interval.get(n)
+                extra = f"; 95 % interval [{iv[0]:.3g}, {iv[1]:.3g}]" if iv else ""
+                lines.append(f"  {n} = {v:.6g} fixed ({self.fixed[n]}{extra})")
+        return "\n".join(lines)
 
 
 def _free_names(variant: str, fit_m: bool) -> list[str]:
@@ -146,12 +172,7 @@ def _free_names(variant: str, fit_m: bool) -> list[str]:
     return names
 
 
-def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = False,
-                      initial: ControlModelParams | None = None,
-                      a5_j_per_k: float | None = None) -> FitResult:
-    """Least squares of eq. 3.20 over a recording (see module docstring)."""
-    from scipy.optimize import least_squares
-
+def _prepare(rec: Recording, variant: str, initial, a5_j_per_k):
     if variant not in VARIANTS:
         raise ValueError(f"identification variant = {variant!r} is out of range (allowed: three | five)")
     p0 = initial or ControlModelParams()
@@ -162,10 +183,14 @@ def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = Fals
         a4 = p0.a4 if math.isfinite(p0.a4) else DEFAULT_A4_K_PER_W
         if not (a5 > 0 and a4 > 0):
             raise ValueError(f"five-parameter fit needs A4 > 0 and A5 > 0 (got {a4}, {a5})")
-        p0 = replace(p0, a4=float(a4), a5=float(a5))
-    else:
-        p0 = replace(p0, a4=float("nan"), a5=float("nan"))   # V = 0: no cooling (eq. 3.19 as is)
-    names = _free_names(variant, fit_m)
+        return replace(p0, a4=float(a4), a5=float(a5))
+    return replace(p0, a4=float("nan"), a5=float("nan"))   # V = 0: no cooling (eq. 3.19 as is)
+
+
+def _least_squares(rec: Recording, p0: ControlModelParams, names: list[str]):
+    """Minimise eq. 3.20 over ``names`` (ratios to p0); returns (params, solution, residual, J)."""
+    from scipy.optimize import least_squares
+
     scale = np.array([getattr(p0, n) for n in names], dtype=float)
     if np.any(scale == 0) or not np.all(np.isfinite(scale)):
         raise ValueError(f"initial parameters {dict(zip(names, scale))} must be finite and non-zero")
@@ -178,20 +203,88 @@ def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = Fals
                        rec.module_temp_c[0])
         return sim - rec.module_temp_c
 
-    # ratio bounds keep signs (A1, A2, A4 > 0, A3 < 0 as in eq. 3.21; 0.1 < m < 2)
-    lb = np.full(len(names), 1e-6)
-    ub = np.full(len(names), 1e6)
-    if fit_m:
+    lb = np.full(len(names), RATIO_BOUNDS[0])
+    ub = np.full(len(names), RATIO_BOUNDS[1])
+    if "m" in names:
         k = names.index("m")
         lb[k], ub[k] = 0.1 / scale[k], 2.0 / scale[k]
     sol = least_squares(resid, np.ones(len(names)), bounds=(lb, ub), method="trf",
                         jac="3-point", x_scale=1.0, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
-    fitted = params_of(sol.x)
-    r = resid(sol.x)
+    return params_of(sol.x), sol, resid(sol.x), sol.jac, scale, (lb, ub)
+
+
+def _stderr(r: np.ndarray, jac_ratio: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """1-sigma standard errors (physical units) from the Jacobian: s^2 (J^T J)^-1, s^2 = SSE/(n-p).
+
+    The residuals of a simulated temperature are serially correlated, so these are a lower
+    bound on the true uncertainty; they rank what the data determine, which is their use here."""
+    n, p = jac_ratio.shape
+    s2 = float(r @ r) / max(n - p, 1)
+    jtj = jac_ratio.T @ jac_ratio
+    cov = s2 * np.linalg.pinv(jtj)
+    return np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.abs(scale)
+
+
+def profile_interval(rec: Recording, p0: ControlModelParams, name: str, others: list[str],
+                     grid_ratios: np.ndarray = np.logspace(-3, 3, 25)) -> tuple[float, float]:
+    """95 % profile-likelihood interval of ``name`` over ``initial x grid_ratios`` (the other
+    free parameters re-fitted at each point): the values whose SSE stays below
+    SSE_min (1 + 3.84/(n - p)).  An interval that reaches the grid's small end is open
+    towards 0 (returned as 0.0), one that reaches its large end is unbounded (+-inf)."""
+    v0 = getattr(p0, name)
+    grid = np.sort(np.asarray(grid_ratios, dtype=float))
+    sses = []
+    for g in grid:
+        _, _, r, *_ = _least_squares(rec, replace(p0, **{name: float(v0 * g)}), others)
+        sses.append(float(r @ r))
+    sses = np.asarray(sses)
+    thresh = sses.min() * (1.0 + 3.84 / max(rec.time_s.size - len(others) - 1, 1))
+    ok = np.flatnonzero(sses <= thresh)
+    lo_mag = 0.0 if ok.min() == 0 else abs(v0) * grid[ok.min()]
+    hi_mag = math.inf if ok.max() == grid.size - 1 else abs(v0) * grid[ok.max()]
+    return (lo_mag, hi_mag) if v0 > 0 else (-hi_mag, -lo_mag)
+
+
+def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = False,
+                      initial: ControlModelParams | None = None,
+                      a5_j_per_k: float | None = None, fix: tuple[str, ...] = ()) -> FitResult:
+    """Least squares of eq. 3.20 over a recording (see module docstring).
+
+    m stays at ``initial.m`` (the thesis's 0.6) unless ``fit_m``; names in ``fix`` stay at
+    ``initial``.  A parameter the data do not determine - it ends within a factor 10 of its
+    sign-keeping bound, or its relative standard error exceeds UNDETERMINED_REL_SE - is not
+    reported as a result: it is held at its initial value (the thesis's, by default), the
+    others are re-fitted, and its 95 % profile interval is reported instead."""
+    p0 = _prepare(rec, variant, initial, a5_j_per_k)
+    fixed = {n: "by request" for n in fix}
+    if not fit_m:
+        fixed.setdefault("m", "by request (thesis: m = 0.6)")
+    names = [n for n in _free_names(variant, fit_m) if n not in fixed]
+    interval = {}
+    while True:
+        params, sol, r, jac, scale, (lb, ub) = _least_squares(rec, p0, names)
+        se = _stderr(r, jac, scale)
+        vals = np.array([getattr(params, n) for n in names])
+        rel = se / np.abs(vals)
+        near_bound = (sol.x < 10 * lb) | (sol.x > ub / 10)
+        if "m" in names:
+            k = names.index("m")
+            near_bound[k] = not (0.1 + 1e-3 < params.m < 2.0 - 1e-3)
+        bad = [(n, rel[k], near_bound[k]) for k, n in enumerate(names) if near_bound[k] or rel[k] > UNDETERMINED_REL_SE]
+        if not bad:
+            break
+        n, rk, nb = max(bad, key=lambda b: (b[2], b[1]))
+        why = "ended at its bound" if nb else f"relative s.e. {rk:.0%}"
+        fixed[n] = f"not determinable from the data ({why}); held at {getattr(p0, n):.4g}"
+        others = [x for x in names if x != n]
+        interval[n] = profile_interval(rec, p0, n, others)
+        names = others
+        if not names:
+            raise ValueError("identification: no parameter is determined by the recording")
     sim = r + rec.module_temp_c
-    return FitResult(fitted, float(r @ r), float(math.sqrt(r @ r / r.size)),
+    return FitResult(params, float(r @ r), float(math.sqrt(r @ r / r.size)),
                      relative_error_pct(sim, rec.module_temp_c), bool(sol.success), str(sol.message),
-                     int(sol.nfev))
+                     int(sol.nfev), dict(zip(names, se.tolist())), fixed, interval)
 
 
 def fit_from_csv(path: str | Path, variant: str = "three", fit_m: bool = False,

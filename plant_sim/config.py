@@ -12,6 +12,8 @@ class PlantConfig:
 
     model: str = spec("high_fidelity", choices=("high_fidelity", "autonomie", "ev"),
                       doc="PHEV module model (high_fidelity, autonomie) or the RAV4 EV pack (ev)")
+    parameters: str = spec("public", choices=("public", "thesis"),
+                           doc="plant parameter set: public (cited data) or thesis (calibrated to eq. 3.21)")
     cabin_temp_c: float = spec(25.0, range=(-30.0, 50.0), doc="inlet (cabin) air temperature")
     ambient_temp_c: float = spec(25.0, range=(-30.0, 50.0), doc="ambient temperature (EV pack surroundings)")
     initial_temp_c: float = spec(25.0, range=(-30.0, 60.0), doc="initial module temperature")

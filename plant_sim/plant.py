@@ -25,6 +25,7 @@ from .config import PlantConfig
 from .drive_cycles import DriveCycle
 from .electrical import CellElectricalModel
 from .ev import EvPlant, ev_traction_power_w
+from .parameter_sets import PlantParameterSet, load_parameter_set
 from .params import RAV4_EV_THERMAL
 from .thermal import AutonomieThermalModel, ModuleThermalModel
 from .vehicle import Powertrain
@@ -68,10 +69,16 @@ def _zoh_index(time_s: float, n: int) -> int:
 class PhevPlant:
     """Prius Plug-in module (high-fidelity or Autonomie thermal model) on a drive cycle."""
 
-    def __init__(self, cfg: PlantConfig, cycle: DriveCycle, powertrain: Powertrain | None = None):
+    def __init__(self, cfg: PlantConfig, cycle: DriveCycle, powertrain: Powertrain | None = None,
+                 parameter_set: PlantParameterSet | None = None):
+        """``parameter_set`` overrides ``cfg.parameters`` (the calibration tries candidate sets)."""
         self.cfg = cfg
         self.cycle = cycle
-        self.thermal = ModuleThermalModel() if cfg.model == "high_fidelity" else AutonomieThermalModel()
+        pset = parameter_set or load_parameter_set(cfg.parameters)
+        self.parameter_set = pset
+        # the set applies to the high-fidelity module; the Autonomie model keeps its own calibration
+        self.thermal = ModuleThermalModel(pset.module) if cfg.model == "high_fidelity" else AutonomieThermalModel()
+        self._resistance_factor = cfg.resistance_factor * pset.resistance_factor
         self.powertrain = powertrain or Powertrain(energy_management=cfg.energy_management)
         self.cell: CellElectricalModel = self.powertrain.cell
         self.load = self.powertrain.current_profile(cycle, cfg.initial_soc, cfg.initial_temp_c)
@@ -102,7 +109,7 @@ class PhevPlant:
         self.fan_velocity_mps = v
         i = self.current_at(self.time_s)
         soc = min(max(self.soc, 0.0), 1.0)
-        r = self.cell.resistance_ohm(soc, self.temp_c, i) * self.cfg.resistance_factor
+        r = self.cell.resistance_ohm(soc, self.temp_c, i) * self._resistance_factor
         tin = self.cfg.cabin_temp_c
         flows = self.thermal.heat_flows(self.temp_c, i, tin, v, r)
         self.temp_c = self.thermal.advance(self.temp_c, dt_s, tin, flows)

@@ -63,10 +63,19 @@ class ModuleThermalParams:
     modules_in_pack: int = 4             # stacks sharing the fan's air in parallel
     duct_area_m2: float = 2 * 0.045 * 0.055   # two fan ducts of 4.5 x 5.5 cm (thesis, GAIA)
     natural_resistance_kpw: float = 0.67      # R_th with the fan off: h ~ 5 W/(m^2 K) on ~0.3 m^2 [E]
+    # Zukauskas' bank law holds for N_L >= 20 rows; a bank of N_L rows has Nu x C2 (Incropera
+    # Table 7.6, staggered, Re > 1e3: N_L = 2 -> 0.76).  1.0 keeps the uncorrected law.
+    nusselt_factor: float = 1.0
+    # approach velocity at the cells per the continuity estimate (duct area / frontal area);
+    # > 1 when the plenum channels the air through less than the full frontal area
+    velocity_factor: float = 1.0
+    # True: the fan-off path (R_th) stays in parallel with forced convection (conduction to the
+    # housing does not stop); False: the thesis's switch block (Fig. 3.9) - R_th only at V = 0
+    natural_path_when_fan_on: bool = True
 
     def validate(self) -> None:
         for name in ("cell_diameter_m", "cell_length_m", "cell_mass_kg", "cell_specific_heat_jpkgk",
-                     "duct_area_m2", "natural_resistance_kpw"):
+                     "duct_area_m2", "natural_resistance_kpw", "nusselt_factor", "velocity_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ModuleThermalParams.{name} must be > 0")
         if self.n_cells < 1 or self.n_transverse < 1 or self.n_transverse > self.n_cells:
@@ -95,7 +104,7 @@ class ModuleThermalParams:
     @property
     def approach_velocity_ratio(self) -> float:
         """Approach velocity at the cells per unit fan (duct) velocity."""
-        return self.duct_area_m2 / (self.modules_in_pack * self.frontal_area_m2)
+        return self.velocity_factor * self.duct_area_m2 / (self.modules_in_pack * self.frontal_area_m2)
 
     @property
     def surface_area_m2(self) -> float:
@@ -198,13 +207,13 @@ class ModuleThermalModel(_LumpedModule):
         air = air_properties(film_temperature_c(temp_c, inlet_temp_c))
         u_inf = velocity_mps * self._approach
         re = reynolds(self._gain * u_inf, p.cell_diameter_m, air.kinematic_viscosity_m2ps)
-        nu = nusselt(re, air.prandtl, prandtl(temp_c))
+        nu = nusselt(re, air.prandtl, prandtl(temp_c)) * p.nusselt_factor
         h = nu * air.conductivity_wpmk / p.cell_diameter_m
         m_dot = air.density_kgpm3 * u_inf * self._frontal
         ntu = h * self._area / (m_dot * air.specific_heat_jpkgk)   # exponent of eq. 3.15
         forced = h * self._area * log_mean_temp_difference(dt_in, ntu)
         outlet = temp_c - dt_in * math.exp(-ntu)
-        return HeatFlows(joule, forced, natural, outlet, h, re, nu, m_dot)
+        return HeatFlows(joule, forced, natural if p.natural_path_when_fan_on else 0.0, outlet, h, re, nu, m_dot)
 
     def conductance_wpk(self, velocity_mps: float, temp_c: float = 30.0, inlet_temp_c: float = 25.0) -> float:
         """Effective module-to-inlet-air conductance Q_tf / (T - T_in) (W/K) at a velocity."""

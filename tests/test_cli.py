@@ -1,5 +1,6 @@
 """The `btms` command line end to end: MIL run folder, the Table 5.1 sweep, identification."""
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -43,7 +44,7 @@ def test_identify_writes_parameters_the_ecu_loads(tmp_path):
     assert r.returncode == 0, r.stderr
     p = ControlModelParams.load(tmp_path / "control_model.yaml")
     assert p.a1 > 0 and p.a2 > 0 and 0.1 < p.m < 2.0
-    errors = {line.split()[0]: float(line.split()[1]) for line in r.stdout.splitlines()
-              if line.split() and line.split()[0] in ("ftp75", "udds", "us06")}
-    assert set(errors) == {"ftp75", "udds", "us06"}
+    report = json.loads((tmp_path / "identification.json").read_text())
+    errors = {row["cycle"]: row["error_pct"] for row in report["validation"]}
+    assert set(errors) == {"ftp75", "udds", "us06", "hwfet"}            # hwfet: not in the fit
     assert all(e < 2.0 for e in errors.values()), errors     # thesis: 0.474, 0.776, 1.56 %

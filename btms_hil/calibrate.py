@@ -1,0 +1,168 @@
+"""Calibrate the ``thesis`` plant parameter set to the thesis's identified model (eq. 3.21).
+
+This is a calibration to the thesis's *identified* control model, not new data: the thesis
+does not publish its plant's parameters, only what identification against that plant gave
+(eq. 3.21).  Our public plant heats ~7x less per A^2 and cools ~1.7x slower per unit heat
+capacity than eq. 3.21 says the thesis's plant did, which makes the thesis's hard cases
+(Calgary-Vancouver, 4xUS06) easy.  Four physically meaningful parameters are set, two by an
+argument and two by the fit:
+
+fixed by argument
+  nusselt_factor = 0.76    the module is a bank of N_L = 2 rows (2 x 7 cells); Zukauskas'
+                           law is for N_L >= 20 and a 2-row staggered bank has Nu x C2 with
+                           C2 = 0.76 (Incropera & DeWitt, Table 7.6, Re_max > 1e3).
+  resistance_factor = 21.5 / 7.035 = 3.06
+                           the cell resistance map is ADVISOR's Saft 6 Ah cell scaled to the
+                           21.5 Ah Prius cell (R x Q_ref/Q).  Eq. 3.21's 3 A1 = 1.40e-5
+                           K/(A^2 s) is R/(m c_p) of a ~5 mOhm, ~0.35 kg cell - the unscaled
+                           6-7 Ah cell - so the thesis's Autonomie plant most plausibly ran the
+                           reference cell unscaled.  The factor undoes the scaling (effective
+                           resistance incl. interconnects and tabs).
+  natural_path_when_fan_on = False
+                           the thesis's switch block (Fig. 3.9): the Autonomie natural-
+                           convection path R_th acts only with the fan off.  Kept in parallel
+                           (the public set), its constant 1.5 W/K dominates the low-speed
+                           cooling of the lighter module and no V^0.6 law fits it.
+fitted (fixed-point on the thesis's identification procedure)
+  cell_mass_kg             module heat capacity N m c_p: sets A1 (heating per A^2) once R is set.
+  velocity_factor          duct-to-bank approach velocity over the continuity estimate: sets A2
+                           (plenum and bypass geometry are not published; < 1 means part of the
+                           fan's air bypasses the cells).
+
+The fit: record the plant over UDDS + FTP-75 + US06 currents with the fan excitation of
+``btms identify``, fit A1-A3 with m = 0.6 (A3 is held at the thesis's value when the data
+do not determine it), then move the heat capacity by A1_fit/A1_thesis and the velocity
+factor by (A2_thesis/A2_fit x C_new/C_old)^(1/0.6) (h ~ V^0.6), until both are within 0.5 %.
+The result is written with its provenance to ``plant_sim/data/parameters/thesis.yaml``.
+
+    btms calibrate [--out FILE] [--seed N]
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ecu_ctrl.control_model import ControlModelParams
+from plant_sim.config import PlantConfig
+from plant_sim.parameter_sets import PlantParameterSet, parameter_set_path
+from plant_sim.thermal import ModuleThermalParams
+
+from .identify import (DEFAULT_V_RANGE, RATE_GRID_MPS, identify_thesis_procedure, model_cooling_rate,
+                       plant_cooling_rate)
+
+THESIS = ControlModelParams()                       # eq. 3.21, m = 0.6
+NUSSELT_FACTOR_TWO_ROWS = 0.76                      # Incropera Table 7.6, staggered, N_L = 2
+RESISTANCE_FACTOR_UNSCALED = 21.5 / 7.035           # undo ADVISOR's capacity scaling of R
+TOLERANCE = 0.005
+#: plant conditions of the identification run (as ``btms identify``)
+PLANT_CFG = PlantConfig(initial_soc=0.85)
+
+
+def candidate(cell_mass_kg: float, velocity_factor: float) -> PlantParameterSet:
+    module = replace(ModuleThermalParams(), nusselt_factor=NUSSELT_FACTOR_TWO_ROWS,
+                     velocity_factor=float(velocity_factor), cell_mass_kg=float(cell_mass_kg),
+                     natural_path_when_fan_on=False)
+    module.validate()
+    return PlantParameterSet("thesis", module, RESISTANCE_FACTOR_UNSCALED)
+
+
+def calibrate(seed: int = 1, max_iter: int = 12, verbose: bool = True) -> tuple[PlantParameterSet, dict]:
+    """Fixed-point iteration of (cell mass, velocity factor) on the identification result."""
+    mass, vf = ModuleThermalParams().cell_mass_kg, 1.0
+    history = []
+    for it in range(max_iter):
+        pset = candidate(mass, vf)
+        res, _ = identify_thesis_procedure(PLANT_CFG, seed, DEFAULT_V_RANGE, parameter_set=pset)
+        e1 = res.params.a1 / THESIS.a1 - 1.0
+        e2 = res.params.a2 / THESIS.a2 - 1.0
+        history.append({"iteration": it, "cell_mass_kg": mass, "velocity_factor": vf,
+                        "a1": res.params.a1, "a2": res.params.a2, "a1_err_pct": 100 * e1, "a2_err_pct": 100 * e2})
+        if verbose:
+            print(f"iter {it}: cell_mass {mass:.4f} kg, velocity_factor {vf:.4f} -> "
+                  f"A1 {res.params.a1:.4e} ({100 * e1:+.2f} %), A2 {res.params.a2:.4e} ({100 * e2:+.2f} %)")
+        if abs(e1) < TOLERANCE and abs(e2) < TOLERANCE:
+            break
+        new_mass = mass * res.params.a1 / THESIS.a1
+        vf = vf * (THESIS.a2 / res.params.a2 * new_mass / mass) ** (1.0 / 0.6)
+        mass = new_mass
+    else:
+        raise RuntimeError(f"calibration did not converge in {max_iter} iterations: {history[-1]}")
+    vg = np.asarray(RATE_GRID_MPS)
+    plant = plant_cooling_rate(PLANT_CFG, vg, parameter_set=pset)
+    thesis = model_cooling_rate(THESIS, vg)
+    info = {"fit": res, "history": history,
+            "cooling_rate_vs_eq321_pct": {f"{v:g}": float(100 * (p / t - 1)) for v, p, t in zip(vg, plant, thesis)}}
+    return pset, info
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
+def to_yaml(pset: PlantParameterSet, info: dict, seed: int) -> str:
+    res = info["fit"]
+    pub = ModuleThermalParams()
+    m = pset.module
+    doc = {
+        "name": "thesis",
+        "description": ("Calibration to the thesis's identified model (eq. 3.21), not new data: "
+                        "see btms_hil/calibrate.py for why each parameter moved."),
+        "provenance": {
+            "command": f"btms calibrate --seed {seed}",
+            "git_commit": _git_commit(),
+            "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "procedure": ("UDDS+FTP-75+US06 currents, fan excitation log-uniform "
+                          f"{DEFAULT_V_RANGE[0]:g}-{DEFAULT_V_RANGE[1]:g} m/s, A1-A3 fitted with m = 0.6"),
+            "targets": {"a1": THESIS.a1, "a2": THESIS.a2, "a3": THESIS.a3, "m": THESIS.m},
+            "identified": {n: float(getattr(res.params, n)) for n in ("a1", "a2", "a3")},
+            "stderr": {k: float(v) for k, v in res.stderr.items()},
+            "fixed": dict(res.fixed),
+            "cooling_rate_vs_eq321_pct": info["cooling_rate_vs_eq321_pct"],
+            "iterations": len(info["history"]),
+            "public_values": {"cell_mass_kg": pub.cell_mass_kg, "velocity_factor": pub.velocity_factor,
+                              "nusselt_factor": pub.nusselt_factor, "resistance_factor": 1.0},
+        },
+        "module_thermal": {"cell_mass_kg": round(m.cell_mass_kg, 6),
+                           "natural_path_when_fan_on": m.natural_path_when_fan_on,
+                           "nusselt_factor": m.nusselt_factor,
+                           "velocity_factor": round(m.velocity_factor, 6)},
+        "cell": {"resistance_factor": round(pset.resistance_factor, 6)},
+    }
+    return ("# Plant parameter set 'thesis' - written by `btms calibrate`; do not edit by hand.\n"
+            + yaml.safe_dump(doc, sort_keys=False))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="btms calibrate", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(parameter_set_path("thesis")),
+                    help="YAML to write (default: the packaged thesis set)")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the fan excitation")
+    args = ap.parse_args(argv)
+    pset, info = calibrate(args.seed)
+    print(info["fit"].report())
+    print("plant cooling rate vs eq. 3.21 (%):",
+          ", ".join(f"{v} m/s {e:+.1f}" for v, e in info["cooling_rate_vs_eq321_pct"].items()))
+    print("changed parameter            public      thesis      ratio")
+    for name, pub, new in pset.changed():
+        print(f"{name:<28} {pub:<11.5g} {new:<11.5g} {new / pub:.4f}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(to_yaml(pset, info, args.seed))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
