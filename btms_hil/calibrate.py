@@ -32,7 +32,8 @@ fitted (fixed-point on the thesis's identification procedure)
 The fit: record the plant over UDDS + FTP-75 + US06 currents with the fan excitation of
 ``btms identify``, fit A1-A3 with m = 0.6 (A3 is held at the thesis's value when the data
 do not determine it), then move the heat capacity by A1_fit/A1_thesis and the velocity
-factor by (A2_thesis/A2_fit x C_new/C_old)^(1/0.6) (h ~ V^0.6), until both are within 0.5 %.
+factor by (k x C_new/C_old)^(1/0.6) (h ~ V^0.6), k balancing the A2 and cooling-rate
+targets (see ``calibrate``), until A1 and k are within 0.5 %.
 The result is written with its provenance to ``plant_sim/data/parameters/thesis.yaml``.
 
     btms calibrate [--out FILE] [--seed N]
@@ -61,6 +62,7 @@ THESIS = ControlModelParams()                       # eq. 3.21, m = 0.6
 NUSSELT_FACTOR_TWO_ROWS = 0.76                      # Incropera Table 7.6, staggered, N_L = 2
 RESISTANCE_FACTOR_UNSCALED = 21.5 / 7.035           # undo ADVISOR's capacity scaling of R
 TOLERANCE = 0.005
+A2_TOLERANCE, RATE_TOLERANCE = 0.10, 0.15     # the issue's targets
 #: plant conditions of the identification run (as ``btms identify``)
 PLANT_CFG = PlantConfig(initial_soc=0.85)
 
@@ -73,32 +75,50 @@ def candidate(cell_mass_kg: float, velocity_factor: float) -> PlantParameterSet:
     return PlantParameterSet("thesis", module, RESISTANCE_FACTOR_UNSCALED)
 
 
+def cooling_scale(a2_err: float, rate_errs: np.ndarray) -> float:
+    """The factor k on the plant's cooling that balances the two targets by their tolerances:
+    minimise max(|k (1 + e_A2) - 1| / 10 %, max_V |k (1 + e_rate(V)) - 1| / 15 %)."""
+    ks = np.linspace(0.7, 1.3, 6001)
+    worst = np.maximum(np.abs(ks * (1 + a2_err) - 1) / A2_TOLERANCE,
+                       np.max(np.abs(ks[:, None] * (1 + rate_errs[None, :]) - 1), axis=1) / RATE_TOLERANCE)
+    return float(ks[np.argmin(worst)])
+
+
 def calibrate(seed: int = 1, max_iter: int = 12, verbose: bool = True) -> tuple[PlantParameterSet, dict]:
-    """Fixed-point iteration of (cell mass, velocity factor) on the identification result."""
+    """Fixed-point iteration of (cell mass, velocity factor) on the identification result.
+
+    The identified A2 sits ~10 % below the plant's own cooling rate at 30/25 degC (eq. 3.19's
+    constant A1 cannot follow the resistance's rise with temperature, and the fit trades
+    cooling against heating), so the cooling is not set to make A2 exact but to balance the
+    A2 target (10 %) against the cooling-rate target (15 %, 5-120 m/s); A1 is made exact."""
     mass, vf = ModuleThermalParams().cell_mass_kg, 1.0
+    vg = np.asarray(RATE_GRID_MPS)
+    thesis = model_cooling_rate(THESIS, vg)
     history = []
     for it in range(max_iter):
         pset = candidate(mass, vf)
         res, _ = identify_thesis_procedure(PLANT_CFG, seed, DEFAULT_V_RANGE, parameter_set=pset)
         e1 = res.params.a1 / THESIS.a1 - 1.0
         e2 = res.params.a2 / THESIS.a2 - 1.0
+        er = plant_cooling_rate(PLANT_CFG, vg, parameter_set=pset) / thesis - 1.0
+        k = cooling_scale(e2, er)
         history.append({"iteration": it, "cell_mass_kg": mass, "velocity_factor": vf,
-                        "a1": res.params.a1, "a2": res.params.a2, "a1_err_pct": 100 * e1, "a2_err_pct": 100 * e2})
+                        "a1": res.params.a1, "a2": res.params.a2, "a1_err_pct": 100 * e1, "a2_err_pct": 100 * e2,
+                        "rate_err_pct": [float(100 * x) for x in er], "cooling_scale": k})
         if verbose:
             print(f"iter {it}: cell_mass {mass:.4f} kg, velocity_factor {vf:.4f} -> "
-                  f"A1 {res.params.a1:.4e} ({100 * e1:+.2f} %), A2 {res.params.a2:.4e} ({100 * e2:+.2f} %)")
-        if abs(e1) < TOLERANCE and abs(e2) < TOLERANCE:
+                  f"A1 {res.params.a1:.4e} ({100 * e1:+.2f} %), A2 {res.params.a2:.4e} ({100 * e2:+.2f} %), "
+                  f"cooling rate {100 * er.min():+.1f}..{100 * er.max():+.1f} %, cooling x {k:.4f}")
+        if abs(e1) < TOLERANCE and abs(k - 1.0) < TOLERANCE:
             break
         new_mass = mass * res.params.a1 / THESIS.a1
-        vf = vf * (THESIS.a2 / res.params.a2 * new_mass / mass) ** (1.0 / 0.6)
+        # cooling rate ~ h / C with h ~ (velocity_factor)^0.6: rescale by k and by the mass change
+        vf = vf * (k * new_mass / mass) ** (1.0 / 0.6)
         mass = new_mass
     else:
         raise RuntimeError(f"calibration did not converge in {max_iter} iterations: {history[-1]}")
-    vg = np.asarray(RATE_GRID_MPS)
-    plant = plant_cooling_rate(PLANT_CFG, vg, parameter_set=pset)
-    thesis = model_cooling_rate(THESIS, vg)
     info = {"fit": res, "history": history,
-            "cooling_rate_vs_eq321_pct": {f"{v:g}": float(100 * (p / t - 1)) for v, p, t in zip(vg, plant, thesis)}}
+            "cooling_rate_vs_eq321_pct": {f"{v:g}": float(100 * e) for v, e in zip(vg, er)}}
     return pset, info
 
 

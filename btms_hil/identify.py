@@ -42,6 +42,9 @@ VALIDATION_CYCLE = "hwfet"
 #: fan velocities at which plant and model cooling rates are compared (m/s)
 RATE_GRID_MPS = (5.0, 10.0, 24.0, 50.0, 80.0, 120.0)
 DEFAULT_V_RANGE = (2.0, 120.0)
+#: independent excitation runs of the training data, and the hold range of a fan level (s)
+DEFAULT_RUNS = 16
+DEFAULT_HOLD_S = (20, 100)
 
 
 def concatenate(cycles: list[DriveCycle], name: str) -> DriveCycle:
@@ -59,16 +62,24 @@ def concatenate(cycles: list[DriveCycle], name: str) -> DriveCycle:
 
 
 def fan_excitation(n: int, v_max_mps: float, seed: int, p_off: float = 0.0,
-                   v_min_mps: float = 1.0) -> np.ndarray:
-    """Piecewise-constant random fan velocities (1 Hz): levels log-uniform in [v_min, v_max]
-    (emphasis on low speeds, where h changes fastest) held 60-300 s, off with p_off."""
+                   v_min_mps: float = 1.0, hold_s=DEFAULT_HOLD_S, levels: int = 16) -> np.ndarray:
+    """Piecewise-constant fan velocities (1 Hz) held hold_s[0]-hold_s[1] s (random), off with p_off.
+
+    Stratified: the levels are a fixed log-spaced grid of ``levels`` values over [v_min, v_max]
+    (emphasis on low speeds, where h changes fastest), visited in a random order and
+    reshuffled after each pass, so every seed excites the same speeds and only the order
+    and the holds differ - the fit then does not depend on which speeds a draw happened to pick."""
     rng = np.random.default_rng(seed)
+    grid = np.geomspace(v_min_mps, v_max_mps, levels)
     out = np.empty(n)
+    order: list[float] = []
     k = 0
     while k < n:
-        hold = int(rng.integers(60, 301))
-        level = 0.0 if rng.random() < p_off else float(np.exp(rng.uniform(np.log(v_min_mps), np.log(v_max_mps))))
-        out[k:k + hold] = level
+        if not order:
+            order = rng.permutation(grid).tolist()
+        hold = int(rng.integers(hold_s[0], hold_s[1] + 1))
+        level = order.pop()
+        out[k:k + hold] = 0.0 if rng.random() < p_off else level
         k += hold
     return out
 
@@ -92,21 +103,37 @@ def record(cycle: DriveCycle, velocity_mps: np.ndarray, plant_cfg: PlantConfig,
 
 def write_csv(data: dict[str, np.ndarray], path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.column_stack([data[c] for c in COLUMNS]), delimiter=",",
-               header=",".join(COLUMNS), comments="", fmt="%.6g")
+    cols = COLUMNS + (("segment",) if "segment" in data else ())
+    np.savetxt(path, np.column_stack([data[c] for c in cols]), delimiter=",",
+               header=",".join(cols), comments="", fmt="%.6g")
     return path
 
 
 def to_recording(data: dict[str, np.ndarray]):
     from ecu_ctrl.identification import Recording
 
-    return Recording(*(data[c] for c in COLUMNS))
+    return Recording(*(data[c] for c in COLUMNS), segment=data.get("segment"))
 
 
-def training_recording(plant_cfg: PlantConfig, seed: int = 1, v_range=DEFAULT_V_RANGE, parameter_set=None):
-    """The thesis's identification input: UDDS + FTP-75 + US06 currents, fan excitation."""
+def training_recording(plant_cfg: PlantConfig, seed: int = 1, v_range=DEFAULT_V_RANGE, parameter_set=None,
+                       runs: int = DEFAULT_RUNS, hold_s=DEFAULT_HOLD_S) -> dict[str, np.ndarray]:
+    """The thesis's identification input, UDDS + FTP-75 + US06 currents combined, driven
+    ``runs`` times from the same initial state with independent fan excitations (seed,
+    seed+1, ...) and concatenated (column ``segment`` numbers the runs; time runs on).
+
+    One run holds ~20 random fan levels; the estimate then depends on which levels the seed
+    drew (A1 and A2 move by 10-30 % between seeds, because the plant's resistance rises with
+    temperature and SOC falls, which eq. 3.19's constant A1 cannot follow).  Several runs with
+    shorter holds average that out, so the fit is the excitation's expectation, not one draw's."""
     cyc = concatenate([DriveCycle.load(c) for c in TRAIN_CYCLES], "+".join(TRAIN_CYCLES))
-    return record(cyc, fan_excitation(len(cyc), v_range[1], seed, v_min_mps=v_range[0]), plant_cfg, parameter_set)
+    parts = []
+    for k in range(runs):
+        v = fan_excitation(len(cyc), v_range[1], seed + 1000 * k, v_min_mps=v_range[0], hold_s=hold_s)
+        d = record(cyc, v, plant_cfg, parameter_set)
+        d["time_s"] = d["time_s"] + k * (len(cyc) + 1.0)
+        d["segment"] = np.full(d["time_s"].size, k)
+        parts.append(d)
+    return {c: np.concatenate([p[c] for p in parts]) for c in COLUMNS + ("segment",)}
 
 
 def plant_cooling_rate(plant_cfg: PlantConfig, velocities, parameter_set=None) -> np.ndarray:
@@ -125,12 +152,20 @@ def model_cooling_rate(params, velocities) -> np.ndarray:
 
 
 def identify_thesis_procedure(plant_cfg: PlantConfig, seed: int = 1, v_range=DEFAULT_V_RANGE,
-                              parameter_set=None, fit_m: bool = False):
-    """A1-A3 (m = 0.6 unless fit_m) fitted on the combined currents; returns (FitResult, data)."""
+                              parameter_set=None, fit_m: bool = False, fit_a3: bool = False,
+                              profile_a3: bool = False):
+    """A1, A2 (and A3 if fit_a3; m = 0.6 unless fit_m) fitted on the combined currents.
+
+    A3 is held at eq. 3.21's value by default: on our plant its estimate moves from -6 to -10
+    m/s between excitation seeds and one seed drives it to its bound, i.e. the data do not pin
+    it down (the thesis's own value makes exp(A3/V) differ from 1 by < 0.3 % above 2 m/s).
+    ``profile_a3`` adds its 95 % profile interval.  Returns (FitResult, data)."""
     from ecu_ctrl import identification as ident
 
     data = training_recording(plant_cfg, seed, v_range, parameter_set)
-    return ident.fit_control_model(to_recording(data), "three", fit_m=fit_m), data
+    return ident.fit_control_model(to_recording(data), "three", fit_m=fit_m,
+                                   fix=() if fit_a3 else ("a3",),
+                                   profile=("a3",) if profile_a3 else ()), data
 
 
 def _plot(path: Path, velocities, plant_rate, model_rate, thesis_rate, traces) -> Path | None:
@@ -161,14 +196,16 @@ def _plot(path: Path, velocities, plant_rate, model_rate, thesis_rate, traces) -
 
 
 def run_identification(out_dir: Path, plant_cfg: PlantConfig | None = None, seed: int = 1,
-                       fit_m: bool = False, v_range=DEFAULT_V_RANGE, verbose: bool = True) -> dict:
+                       fit_m: bool = False, v_range=DEFAULT_V_RANGE, verbose: bool = True,
+                       fit_a3: bool = False, profile_a3: bool = True) -> dict:
     """Steps 1-4 above; returns the result dict also written to identification.json."""
     from ecu_ctrl import identification as ident
     from ecu_ctrl.control_model import ControlModelParams
 
     cfg = plant_cfg or PlantConfig(initial_soc=0.85)
     out_dir.mkdir(parents=True, exist_ok=True)
-    res, train = identify_thesis_procedure(cfg, seed, v_range, fit_m=fit_m)
+    res, train = identify_thesis_procedure(cfg, seed, v_range, fit_m=fit_m, fit_a3=fit_a3,
+                                           profile_a3=profile_a3)
     write_csv(train, out_dir / "identification_data.csv")
     params = res.params
     traces, val_rows = {}, []
@@ -194,7 +231,9 @@ def run_identification(out_dir: Path, plant_cfg: PlantConfig | None = None, seed
     result = {
         "plant": {"parameters": cfg.parameters, "model": cfg.model},
         "procedure": {"cycles": list(TRAIN_CYCLES), "fan_range_mps": list(v_range), "seed": seed,
-                      "m": "fitted" if fit_m else "fixed at 0.6"},
+                      "runs": DEFAULT_RUNS, "hold_s": list(DEFAULT_HOLD_S),
+                      "m": "fitted" if fit_m else "fixed at 0.6",
+                      "a3": "fitted" if fit_a3 else "fixed at eq. 3.21's value"},
         "params": {n: getattr(params, n) for n in ("a1", "a2", "a3", "m")},
         "stderr": res.stderr, "fixed": res.fixed, "interval": _interval_json(res.interval),
         "rmse_k": res.rmse_k, "validation": val_rows,
@@ -324,6 +363,9 @@ def main(argv=None) -> int:
     ap.add_argument("--v-max", type=float, default=DEFAULT_V_RANGE[1], help="excitation: highest fan level (m/s)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--fit-m", action="store_true", help="fit the exponent m too (default: fixed at 0.6)")
+    ap.add_argument("--fit-a3", action="store_true",
+                    help="fit A3 too (default: held at eq. 3.21's value; its profile interval is reported)")
+    ap.add_argument("--no-interval", action="store_true", help="skip A3's profile interval (~30 s)")
     args = ap.parse_args(argv)
     if not 0 < args.v_min < args.v_max:
         print(f"btms identify: --v-min/--v-max: need 0 < v_min < v_max (got {args.v_min}, {args.v_max})",
@@ -333,7 +375,8 @@ def main(argv=None) -> int:
         run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m)
     else:
         run_identification(Path(args.out), PlantConfig(parameters=args.parameters, initial_soc=0.85),
-                           args.seed, args.fit_m, (args.v_min, args.v_max))
+                           args.seed, args.fit_m, (args.v_min, args.v_max), fit_a3=args.fit_a3,
+                           profile_a3=not args.no_interval)
     return 0
 
 

@@ -48,6 +48,9 @@ class Recording:
     velocity_mps: np.ndarray
     inlet_temp_c: np.ndarray
     module_temp_c: np.ndarray
+    #: experiment number per sample (optional): several runs fitted jointly, the model
+    #: restarted at each run's first recorded temperature (multi-experiment identification)
+    segment: np.ndarray | None = None
 
     def __post_init__(self):
         arrs = [np.asarray(getattr(self, c), dtype=float).ravel() for c in COLUMNS]
@@ -64,6 +67,19 @@ class Recording:
             raise ValueError("recording time_s must be strictly increasing")
         if np.any(self.velocity_mps < 0):
             raise ValueError("recording velocity_mps must be >= 0 (0 = fan off)")
+        if self.segment is not None:
+            seg = np.asarray(self.segment).ravel()
+            if seg.size != n or np.any(np.diff(seg) < 0):
+                raise ValueError("recording segment must have one non-decreasing entry per sample")
+            self.segment = seg.astype(int)
+
+    def segments(self) -> list[slice]:
+        """Sample ranges of the recording's experiments (one when ``segment`` is absent)."""
+        if self.segment is None:
+            return [slice(0, self.time_s.size)]
+        cut = np.flatnonzero(np.diff(self.segment)) + 1
+        edges = [0, *cut.tolist(), self.time_s.size]
+        return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
 
 
 def load_recording(path: str | Path) -> Recording:
@@ -78,7 +94,8 @@ def load_recording(path: str | Path) -> Recording:
         missing = [c for c in COLUMNS if c not in header]
         if missing:
             raise ValueError(f"{path}: recording lacks column(s) {missing} (needs {','.join(COLUMNS)})")
-        idx = [header.index(c) for c in COLUMNS]
+        cols = COLUMNS + (("segment",) if "segment" in header else ())
+        idx = [header.index(c) for c in cols]
         rows = []
         for line_no, r in enumerate(reader, start=2):
             if not r or not any(x.strip() for x in r):
@@ -87,8 +104,8 @@ def load_recording(path: str | Path) -> Recording:
                 rows.append([float(r[i]) for i in idx])
             except (ValueError, IndexError):
                 raise ValueError(f"{path}:{line_no}: non-numeric or missing value") from None
-    data = np.asarray(rows, dtype=float).reshape(-1, len(COLUMNS))
-    return Recording(*(data[:, i] for i in range(len(COLUMNS))))
+    data = np.asarray(rows, dtype=float).reshape(-1, len(cols))
+    return Recording(*(data[:, i] for i in range(len(cols))))
 
 
 def simulate(params: ControlModelParams, time_s, current_a, velocity_mps, inlet_temp_c,
@@ -111,6 +128,12 @@ def simulate(params: ControlModelParams, time_s, current_a, velocity_mps, inlet_
         x = ak * x + bk
         out.append(x)
     return np.asarray(out)
+
+
+def simulate_recording(params: ControlModelParams, rec: Recording) -> np.ndarray:
+    """:func:`simulate` over each experiment of ``rec``, restarted at its first temperature."""
+    return np.concatenate([simulate(params, rec.time_s[s], rec.current_a[s], rec.velocity_mps[s],
+                                    rec.inlet_temp_c[s], rec.module_temp_c[s][0]) for s in rec.segments()])
 
 
 def relative_error_pct(model_temp, valid_temp) -> float:
@@ -158,7 +181,11 @@ class FitResult:
                 lines.append(f"  {n} = {v:.6g} +- {se:.3g} (1 s.e., {100 * se / abs(v):.2f} %)")
             elif n in self.fixed:
                 iv = self.interval.get(n)
-                extra = f"; 95 % interval [{iv[0]:.3g}, {iv[1]:.3g}]" if iv else ""
+                extra = ""
+                if iv:
+                    inside = iv[0] <= v <= iv[1]
+                    extra = (f"; 95 % profile interval [{iv[0]:.3g}, {iv[1]:.3g}]"
+                             + ("" if inside else ", which excludes the held value"))
                 lines.append(f"  {n} = {v:.6g} fixed ({self.fixed[n]}{extra})")
         return "\n".join(lines)
 
@@ -199,9 +226,7 @@ def _least_squares(rec: Recording, p0: ControlModelParams, names: list[str]):
         return replace(p0, **{n: float(v) for n, v in zip(names, x * scale)})
 
     def resid(x):
-        sim = simulate(params_of(x), rec.time_s, rec.current_a, rec.velocity_mps, rec.inlet_temp_c,
-                       rec.module_temp_c[0])
-        return sim - rec.module_temp_c
+        return simulate_recording(params_of(x), rec) - rec.module_temp_c
 
     lb = np.full(len(names), RATIO_BOUNDS[0])
     ub = np.full(len(names), RATIO_BOUNDS[1])
@@ -214,19 +239,19 @@ def _least_squares(rec: Recording, p0: ControlModelParams, names: list[str]):
 
 
 def _stderr(r: np.ndarray, jac_ratio: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """1-sigma standard errors (physical units) from the Jacobian: s^2 (J^T J)^-1, s^2 = SSE/(n-p).
-
-    The residuals of a simulated temperature are serially correlated, so these are a lower
-    bound on the true uncertainty; they rank what the data determine, which is their use here."""
+    """1-sigma standard errors (physical units) from the Jacobian: s^2 (J^T J)^-1, s^2 = SSE/(n-p),
+    inflated by sqrt((1 + rho)/(1 - rho)) for the lag-1 autocorrelation rho of the residuals
+    (a simulated temperature's errors are strongly correlated; white-noise s.e. would be far
+    too small).  Still an approximation: the model error is not noise."""
     n, p = jac_ratio.shape
     s2 = float(r @ r) / max(n - p, 1)
-    jtj = jac_ratio.T @ jac_ratio
-    cov = s2 * np.linalg.pinv(jtj)
+    rho = float(np.clip(np.dot(r[1:], r[:-1]) / max(float(r @ r), 1e-300), 0.0, 0.999))
+    cov = s2 * np.linalg.pinv(jac_ratio.T @ jac_ratio) * (1.0 + rho) / (1.0 - rho)
     return np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.abs(scale)
 
 
 def profile_interval(rec: Recording, p0: ControlModelParams, name: str, others: list[str],
-                     grid_ratios: np.ndarray = np.logspace(-3, 3, 25)) -> tuple[float, float]:
+                     grid_ratios: np.ndarray = np.logspace(-3, 3, 13)) -> tuple[float, float]:
     """95 % profile-likelihood interval of ``name`` over ``initial x grid_ratios`` (the other
     free parameters re-fitted at each point): the values whose SSE stays below
     SSE_min (1 + 3.84/(n - p)).  An interval that reaches the grid's small end is open
@@ -247,14 +272,16 @@ def profile_interval(rec: Recording, p0: ControlModelParams, name: str, others: 
 
 def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = False,
                       initial: ControlModelParams | None = None,
-                      a5_j_per_k: float | None = None, fix: tuple[str, ...] = ()) -> FitResult:
+                      a5_j_per_k: float | None = None, fix: tuple[str, ...] = (),
+                      profile: tuple[str, ...] = ()) -> FitResult:
     """Least squares of eq. 3.20 over a recording (see module docstring).
 
     m stays at ``initial.m`` (the thesis's 0.6) unless ``fit_m``; names in ``fix`` stay at
     ``initial``.  A parameter the data do not determine - it ends within a factor 10 of its
     sign-keeping bound, or its relative standard error exceeds UNDETERMINED_REL_SE - is not
     reported as a result: it is held at its initial value (the thesis's, by default), the
-    others are re-fitted, and its 95 % profile interval is reported instead."""
+    others are re-fitted, and its 95 % profile interval is reported instead.  ``profile``
+    names fixed parameters whose profile interval is wanted too (it costs ~13 fits each)."""
     p0 = _prepare(rec, variant, initial, a5_j_per_k)
     fixed = {n: "by request" for n in fix}
     if not fit_m:
@@ -281,6 +308,9 @@ def fit_control_model(rec: Recording, variant: str = "three", fit_m: bool = Fals
         names = others
         if not names:
             raise ValueError("identification: no parameter is determined by the recording")
+    for n in profile:
+        if n in fixed and n not in interval and n != "m":
+            interval[n] = profile_interval(rec, p0, n, names)
     sim = r + rec.module_temp_c
     return FitResult(params, float(r @ r), float(math.sqrt(r @ r / r.size)),
                      relative_error_pct(sim, rec.module_temp_c), bool(sol.success), str(sol.message),

@@ -4,8 +4,8 @@ description: 'Calibration to the thesis''s identified model (eq. 3.21), not new 
   see btms_hil/calibrate.py for why each parameter moved.'
 provenance:
   command: btms calibrate --seed 1
-  git_commit: 26a800d
-  date_utc: '2026-12-15T21:41:33Z'
+  git_commit: 3473bfe
+  date_utc: '2026-12-15T21:47:20Z'
   procedure: UDDS+FTP-75+US06 currents, fan excitation log-uniform 2-120 m/s, A1-A3
     fitted with m = 0.6
   targets:
@@ -14,32 +14,32 @@ provenance:
     a3: -0.00475823397492004
     m: 0.6
   identified:
-    a1: 4.636895267373119e-06
-    a2: 0.00020419553784040636
+    a1: 4.656528729764151e-06
+    a2: 0.0001893812669964557
     a3: -0.00475823397492004
   stderr:
-    a1: 9.891027572448015e-09
-    a2: 5.902674216479668e-07
+    a1: 2.109556956887408e-07
+    a2: 1.0973054795269575e-05
   fixed:
+    a3: by request
     m: 'by request (thesis: m = 0.6)'
-    a3: not determinable from the data (ended at its bound); held at -0.004758
   cooling_rate_vs_eq321_pct:
-    '5': -1.6970961593263945
-    '10': 1.9630027169750264
-    '24': 5.523630067512553
-    '50': 7.770026429925081
-    '80': 8.923571056920032
-    '120': 9.76928409799438
-  iterations: 4
+    '5': -0.8724998647564042
+    '10': 2.9470518921121736
+    '24': 6.6688182693902975
+    '50': 9.01986198417044
+    '80': 10.228027283445806
+    '120': 11.114162452399846
+  iterations: 7
   public_values:
     cell_mass_kg: 0.8
     velocity_factor: 1.0
     nusselt_factor: 1.0
     resistance_factor: 1.0
 module_thermal:
-  cell_mass_kg: 0.387859
+  cell_mass_kg: 0.362888
   natural_path_when_fan_on: false
   nusselt_factor: 0.76
-  velocity_factor: 1.575825
+  velocity_factor: 1.443098
 cell:
   resistance_factor: 3.056148
