@@ -46,6 +46,7 @@ MAX_GRADE = 0.35         # rise/run; steepest public roads are ~0.35
 _TIME_STEP_TOL_S = 1e-6
 
 _REPEAT_RE = re.compile(r"^(\d+)x([a-z0-9_]+)$")
+_ROUTE_GRADE_RE = re.compile(r"^calgary_vancouver_(\d+(?:\.\d+)?)pct$")
 
 
 class DriveCycleError(ValueError):
@@ -90,8 +91,9 @@ class DriveCycle:
     # ---------------------------------------------------------------- construction
     @staticmethod
     def names() -> list[str]:
-        """Names accepted by :meth:`load` (besides file paths and ``NxNAME`` repeats)."""
-        return [*_EPA_FILES, "4xus06", "calgary_vancouver"]
+        """Names accepted by :meth:`load` (besides file paths, ``NxNAME`` repeats and
+        ``calgary_vancouver_<G>pct``, the route with its climbs at G % grade)."""
+        return [*_EPA_FILES, "4xus06", "calgary_vancouver", "calgary_vancouver_linear"]
 
     @classmethod
     def load(cls, name_or_path: str | Path) -> "DriveCycle":
@@ -108,6 +110,11 @@ class DriveCycle:
             return cyc
         if key == "calgary_vancouver":
             return calgary_vancouver()
+        if key == "calgary_vancouver_linear":
+            return calgary_vancouver(grade=None)._replace(name=key)
+        g = _ROUTE_GRADE_RE.match(key)
+        if g:
+            return calgary_vancouver(grade=float(g.group(1)) / 100.0)._replace(name=key)
         m = _REPEAT_RE.match(key)
         if m and m.group(2) in cls.names() and int(m.group(1)) >= 1:
             base = cls.load(m.group(2))
@@ -338,15 +345,54 @@ def route_cycle(distance_m: np.ndarray, elevation_m: np.ndarray, *, cruise_mps: 
     return DriveCycle(name=name, time_s=t, speed_mps=v, grade_rad=np.arcsin(slope[seg]), source=source)
 
 
-def calgary_vancouver(cruise_mps: float = 25.0, accel_mps2: float = 1.0) -> DriveCycle:
-    """Calgary -> Vancouver (976 km, Hwy 1 / Coquihalla) at 90 km/h, ~10.85 h.
+#: grade the route's elevation changes are concentrated into (rise per road distance): the
+#: public descriptions of the Coquihalla (Hope -> summit) speak of 6-10 % grades; 7 % is
+#: taken as the default, and findings are reported at 4, 7 and 10 % (README)
+ROUTE_GRADE = 0.07
+
+
+def concentrated_profile(distance_m: np.ndarray, elevation_m: np.ndarray,
+                         grade: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same waypoints, each segment's elevation change concentrated into one climb or
+    descent at ``grade`` (|dz/ds|) next to the segment's higher waypoint, the rest level.
+
+    Passes and summits are where mountain roads are steep and valleys where they are level,
+    so a climb ends at the upper waypoint and a descent starts from it.  A segment already
+    steeper on average than ``grade`` keeps its straight line.  The waypoints, the total
+    length and every waypoint's elevation are unchanged; only where the grade sits moves."""
+    if not 0.0 < grade < 1.0:
+        raise DriveCycleError(f"route grade = {grade} is out of range (allowed: 0 < grade < 1)")
+    d_out, z_out = [float(distance_m[0])], [float(elevation_m[0])]
+    for d0, d1, z0, z1 in zip(distance_m[:-1], distance_m[1:], elevation_m[:-1], elevation_m[1:]):
+        length, dz = float(d1 - d0), float(z1 - z0)
+        ramp = abs(dz) / grade
+        if ramp < length and dz != 0.0:
+            knee = d1 - ramp if dz > 0 else d0 + ramp      # the steep part touches the higher end
+            d_out.append(float(knee))
+            z_out.append(float(z0 if dz > 0 else z1))
+        d_out.append(float(d1))
+        z_out.append(float(z1))
+    return np.asarray(d_out), np.asarray(z_out)
+
+
+def calgary_vancouver(cruise_mps: float = 25.0, accel_mps2: float = 1.0,
+                      grade: float | None = ROUTE_GRADE) -> DriveCycle:
+    """Calgary -> Vancouver (976 km, Hwy 1 / Coquihalla) at 90 km/h, ~10.85 h (the thesis's
+    direction and speed).
 
     The elevation profile is reconstructed from published summit and town elevations
-    (data/route/PROVENANCE.md): net 1048 m -> 10 m, average grades <= ~2.5 %."""
+    (data/route/PROVENANCE.md): net 1048 m -> 10 m.  Joined by straight lines the steepest
+    average grade is ~2.5 %, which no real mountain pass has; by default each elevation
+    change is concentrated at ``grade`` (7 %, :func:`concentrated_profile`).  ``grade=None``
+    keeps the straight lines."""
     d, z = load_route_profile()
+    label = "straight lines between waypoints"
+    if grade is not None:
+        d, z = concentrated_profile(d, z, grade)
+        label = f"elevation changes concentrated at {100 * grade:g} % grade"
     return route_cycle(d, z, cruise_mps=cruise_mps, accel_mps2=accel_mps2, name="calgary_vancouver",
-                       source="data/route/calgary_vancouver_profile.csv (reconstructed profile) "
-                              f"at {cruise_mps} m/s, ramps {accel_mps2} m/s^2")
+                       source="data/route/calgary_vancouver_profile.csv (reconstructed profile, "
+                              f"{label}) at {cruise_mps} m/s, ramps {accel_mps2} m/s^2")
 
 
 def scenario_cycle(cycle: str, base_dir: str | Path = ".", duration_s: float = 0.0) -> DriveCycle:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from plant_sim.drive_cycles import (CYCLE_DIR, ROUTE_PROFILE_CSV, DriveCycle, DriveCycleError,
-                                    load_route_profile)
+                                    load_route_profile, concentrated_profile)
 
 MILE_M = 1609.344
 
@@ -99,24 +99,52 @@ def test_calgary_vancouver_route_figures():
     assert np.max(np.abs(cyc.acceleration_mps2)) <= 1.0 + 1e-12
 
 
-def test_calgary_vancouver_grade_integrates_back_to_profile():
-    cyc = DriveCycle.load("calgary_vancouver")
+@pytest.mark.parametrize("name, grade", [("calgary_vancouver_linear", None), ("calgary_vancouver", 0.07)])
+def test_calgary_vancouver_grade_integrates_back_to_profile(name, grade):
+    cyc = DriveCycle.load(name)
     d, z = load_route_profile()
     assert z[0] == 1048 and z[-1] == 10
+    if grade is not None:
+        d, z = concentrated_profile(d, z, grade)
     # Grade is piecewise constant per second, evaluated at s(t): at each profile breakpoint the
     # integral can be off by at most one step's travel times the slope jump.
     slope = np.diff(z) / np.diff(d)
     bound = float(np.sum(np.abs(np.diff(slope)))) * cyc.max_speed_mps * 1.0
     assert abs(cyc.elevation_change_m - (z[-1] - z[0])) <= bound
-    assert abs(cyc.elevation_change_m - (z[-1] - z[0])) < 5.0
+    assert abs(cyc.elevation_change_m - (z[-1] - z[0])) < 10.0
     # the grade follows the profile: elevation rebuilt by cumulative integration vs interpolation
     v, s = cyc.speed_mps, cyc.odometer_m
     rise = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] * np.sin(cyc.grade_rad[1:])
                                                   + v[:-1] * np.sin(cyc.grade_rad[:-1])))))
-    assert np.max(np.abs(z[0] + rise - np.interp(s, d, z))) < 5.0
-    # Kicking Horse Pass descent (km 194-210, 1627 -> 1247 m) appears as the right downgrade
-    i = np.searchsorted(s, 200e3)
+    assert np.max(np.abs(z[0] + rise - np.interp(s, d, z))) < 10.0
+
+
+def test_calgary_vancouver_linear_kicking_horse_is_the_average_downgrade():
+    cyc = DriveCycle.load("calgary_vancouver_linear")
+    i = np.searchsorted(cyc.odometer_m, 200e3)        # km 194-210, 1627 -> 1247 m
     assert math.sin(cyc.grade_rad[i]) == pytest.approx((1247 - 1627) / 16e3, rel=1e-9)
+
+
+@pytest.mark.parametrize("grade", [0.04, 0.07, 0.10])
+def test_route_concentrates_each_elevation_change_at_the_grade(grade):
+    """Waypoints keep their elevations; the climbs and descents run at the grade next to the
+    higher waypoint (Kicking Horse Pass: the 380 m drop to Field starts at the pass)."""
+    d0, z0 = load_route_profile()
+    d, z = concentrated_profile(d0, z0, grade)
+    np.testing.assert_allclose(np.interp(d0, d, z), z0, atol=1e-9)
+    slope = np.diff(z) / np.diff(d)
+    assert np.max(np.abs(slope)) == pytest.approx(grade, rel=1e-9)
+    assert np.all((np.abs(slope) < 1e-12) | (np.abs(np.abs(slope) - grade) < 1e-9))
+    cyc = DriveCycle.load(f"calgary_vancouver_{round(100 * grade)}pct")
+    s, g = cyc.odometer_m, np.sin(cyc.grade_rad)
+    assert g[np.searchsorted(s, 195e3)] == pytest.approx(-grade, rel=1e-9)          # leaving the pass
+    assert g[np.searchsorted(s, 194e3 + 380.0 / grade + 500.0)] == 0.0              # level to Field
+    # the climb to Coquihalla Summit (Merritt 605 m -> 1244 m at km 772) ends at the summit
+    assert g[np.searchsorted(s, 771.5e3)] == pytest.approx(grade, rel=1e-9)
+    # the total climbing is the waypoints' (the grade only moves where it happens)
+    climb = np.sum(np.clip(np.diff(z0), 0, None))
+    assert np.sum(np.clip(np.diff(z), 0, None)) == pytest.approx(climb, rel=1e-12)
+    assert cyc.duration_s == DriveCycle.load("calgary_vancouver_linear").duration_s     # 90 km/h
 
 
 def test_user_csv_round_trip(tmp_path):

@@ -1,4 +1,4 @@
-# Calgary-Vancouver (Trans-Canada / Coquihalla, 976 km at 90 km/h, grade from the reconstructed
+# Calgary-Vancouver (Trans-Canada / Coquihalla, 976 km at 90 km/h, climbs at 7 % grade on the reconstructed
 # elevation profile) with the rule-based fan (Figure 5.2)
 name: calgary_vancouver_rule_based
 platform: phev
