@@ -79,6 +79,12 @@ def cmd_calibrate(args) -> int:
     return calibrate_main(args.rest)
 
 
+def cmd_findings(args) -> int:
+    from .findings import main as findings_main
+
+    return findings_main(args.rest)
+
+
 def cmd_demo(args) -> int:
     from .demo import main as demo_main
 
@@ -109,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
             ("calibrate", cmd_calibrate, "re-derive the 'thesis' plant parameter set from eq. 3.21"),
+            ("findings", cmd_findings, "run the thesis's findings against their baselines; findings.json + table"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
@@ -120,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
-               "identify": cmd_identify, "demo": cmd_demo, "calibrate": cmd_calibrate}
+               "identify": cmd_identify, "demo": cmd_demo, "calibrate": cmd_calibrate,
+               "findings": cmd_findings}
 
 
 def main(argv=None) -> int:

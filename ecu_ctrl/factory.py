@@ -5,7 +5,8 @@
 
 Types and their keys (every type also accepts ``sample_s``):
 
-  rule_based     on_temp_c (35), off_temp_c (33), v_max_mps (24: the fan's "on" velocity)
+  rule_based     on_temp_c (35), off_temp_c (33), v_max_mps (24: the fan's "on" velocity),
+                 inlet_margin_k (unset: the thesis thermostat; K: fan only while the inlet is that much cooler)
   always_on      velocity_mps (default v_max_mps, 24)
   pid            setpoint_c (temp_ref_c), v_max_mps, tau_c_s (100), op_temp_c (35),
                  op_velocity_mps (v_max/2), op_inlet_temp_c (25), anti_windup, kp + ti_s
@@ -68,7 +69,8 @@ _EV_SCORE_FIELDS = {"lam", "gam", "temp_ref_c", "temp_min_c", "temp_max_c", "soc
 
 # type-specific keys -> kind ("num", "int", "str", "any")
 _OWN_KEYS = {
-    "rule_based": {"on_temp_c": "num", "off_temp_c": "num", "v_max_mps": "num", "sample_s": "num"},
+    "rule_based": {"on_temp_c": "num", "off_temp_c": "num", "v_max_mps": "num", "sample_s": "num",
+                   "inlet_margin_k": "num"},
     "always_on": {"velocity_mps": "num", "v_max_mps": "num", "sample_s": "num"},
     "pid": {"setpoint_c": "num", "v_max_mps": "num", "sample_s": "num", "tau_c_s": "num",
             "op_temp_c": "num", "op_velocity_mps": "num", "op_inlet_temp_c": "num",
@@ -254,7 +256,8 @@ def _build(ctype: str, s: dict, phev: ControlModelParams, ev: EvModelParams, sou
     sample_s = float(s.get("sample_s", 1.0))
     v_max = float(s.get("v_max_mps", 24.0))
     if ctype == "rule_based":
-        return RuleBasedController(s.get("on_temp_c", 35.0), s.get("off_temp_c", 33.0), v_max, sample_s)
+        return RuleBasedController(s.get("on_temp_c", 35.0), s.get("off_temp_c", 33.0), v_max, sample_s,
+                                   s.get("inlet_margin_k"))
     if ctype == "always_on":
         if "velocity_mps" in s and "v_max_mps" in s and s["velocity_mps"] != s["v_max_mps"]:
             raise ControllerSpecError("controller (always_on): give velocity_mps or v_max_mps, "

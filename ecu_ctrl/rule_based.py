@@ -20,7 +20,10 @@ class RuleBasedController(Controller):
     name = "rule_based"
 
     def __init__(self, on_temp_c: float = 35.0, off_temp_c: float = 33.0,
-                 v_on_mps: float = 24.0, sample_s: float = 1.0):
+                 v_on_mps: float = 24.0, sample_s: float = 1.0, inlet_margin_k: float | None = None):
+        """``inlet_margin_k``: None is the thesis's thermostat.  A number makes it inlet-aware:
+        the fan runs only while the inlet (cabin) air is at least that much cooler than the
+        module - blowing 38 degC cabin air over a 35 degC pack heats it."""
         if not (math.isfinite(on_temp_c) and math.isfinite(off_temp_c) and off_temp_c < on_temp_c):
             raise ValueError(f"rule_based: off_temp_c ({off_temp_c}) must be below on_temp_c ({on_temp_c})")
         if not (0 < v_on_mps <= 300):
@@ -29,6 +32,9 @@ class RuleBasedController(Controller):
             raise ValueError(f"rule_based.sample_s = {sample_s!r} is out of range (allowed: (0, 600] s)")
         self.on_temp_c, self.off_temp_c, self.v_on_mps = float(on_temp_c), float(off_temp_c), float(v_on_mps)
         self.sample_s = float(sample_s)
+        if inlet_margin_k is not None and not (math.isfinite(inlet_margin_k) and 0.0 <= inlet_margin_k <= 20.0):
+            raise ValueError(f"rule_based.inlet_margin_k = {inlet_margin_k!r} is out of range (allowed: 0 .. 20 K)")
+        self.inlet_margin_k = None if inlet_margin_k is None else float(inlet_margin_k)
         self.preview_samples = 0
         self.reset()
 
@@ -44,7 +50,10 @@ class RuleBasedController(Controller):
             self.fan_on = True
         elif temp <= self.off_temp_c:
             self.fan_on = False
-        return Command(fan_velocity_mps=self.v_on_mps if self.fan_on else 0.0)
+        run = self.fan_on
+        if run and self.inlet_margin_k is not None and math.isfinite(meas.inlet_temp_c):
+            run = meas.inlet_temp_c <= temp - self.inlet_margin_k
+        return Command(fan_velocity_mps=self.v_on_mps if run else 0.0)
 
 
 class AlwaysOnController(Controller):

@@ -4,10 +4,10 @@ description: 'Calibration to the thesis''s identified model (eq. 3.21), not new 
   see btms_hil/calibrate.py for why each parameter moved.'
 provenance:
   command: btms calibrate --seed 1
-  git_commit: 3473bfe
-  date_utc: '2026-12-15T21:47:20Z'
-  procedure: UDDS+FTP-75+US06 currents, fan excitation log-uniform 2-120 m/s, A1-A3
-    fitted with m = 0.6
+  git_commit: f64e297
+  date_utc: '2026-12-15T22:02:48Z'
+  procedure: 16 runs of the UDDS+FTP-75+US06 currents, stratified fan excitation 2-120
+    m/s, A1 and A2 fitted (A3 held at eq. 3.21's value, m = 0.6)
   targets:
     a1: 4.65001845538083e-06
     a2: 0.000204191388712604
