@@ -78,7 +78,7 @@ def candidate(cell_mass_kg: float, velocity_factor: float) -> PlantParameterSet:
 def cooling_scale(a2_err: float, rate_errs: np.ndarray) -> float:
     """The factor k on the plant's cooling that balances the two targets by their tolerances:
     minimise max(|k (1 + e_A2) - 1| / 10 %, max_V |k (1 + e_rate(V)) - 1| / 15 %)."""
-    ks = np.linspace(0.7, 1.3, 6001)
+    ks = np.geomspace(0.2, 5.0, 20001)
     worst = np.maximum(np.abs(ks * (1 + a2_err) - 1) / A2_TOLERANCE,
                        np.max(np.abs(ks[:, None] * (1 + rate_errs[None, :]) - 1), axis=1) / RATE_TOLERANCE)
     return float(ks[np.argmin(worst)])

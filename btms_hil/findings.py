@@ -217,8 +217,8 @@ def findings(runs: dict) -> list[dict]:
         ", ".join(f"N {k}: on {r['first_fan_on_s']:.0f} s, peak {r['peak_temp_c']:.1f}"
                   for k, r in zip((10, 50, 200, 400), hs)),
         "N_p 10 (the shortest horizon)",
-        mono and hs[-1]["first_fan_on_s"] < hs[0]["first_fan_on_s"] and hs[-1]["peak_temp_c"] < hs[0]["peak_temp_c"] - 0.05,
-        True, "the baseline is the shortest horizon")
+        mono and hs[-1]["first_fan_on_s"] < hs[0]["first_fan_on_s"] and hs[-1]["peak_temp_c"] < hs[0]["peak_temp_c"] - 0.2,
+        True, "the baseline is the shortest horizon; 'lower' needs > 0.2 K")
     ut, un = R["udds_rule_mil"], R["udds_nmpc"]
     add("udds_thermostat_switches_on", "5.10", "UDDS from 25 degC: the thermostat switches on",
         "switches on", f"effort {ut['fan_effort_m2ps']:.3g} m^2/s, {_peak_above(ut)}",
@@ -227,7 +227,9 @@ def findings(runs: dict) -> list[dict]:
     ratio = un["fan_effort_m2ps"] / ut["fan_effort_m2ps"] if ut["fan_effort_m2ps"] > 0 else math.nan
     add("udds_nmpc_vs_thermostat", "5.10, Table 5.1", "UDDS (N_p 10, w1 10, w2 0.001): NMPC fan effort and "
         "peak against the thermostat", "~80 % less effort, similar peak",
-        f"NMPC effort {un['fan_effort_m2ps']:.3g} ({100 * (ratio - 1):+.0f} %), peak {un['peak_temp_c']:.1f}",
+        f"NMPC effort {un['fan_effort_m2ps']:.3g}"
+        + (f" ({100 * (ratio - 1):+.0f} %)" if math.isfinite(ratio) else " (thermostat never on)")
+        + f", peak {un['peak_temp_c']:.1f}",
         f"thermostat effort {ut['fan_effort_m2ps']:.3g}, peak {ut['peak_temp_c']:.1f}",
         ratio < 0.5 and un["peak_temp_c"] <= ut["peak_temp_c"] + 0.5, ut["fan_effort_m2ps"] > 0)
     ho, ht, hi = R["hot_off"], R["hot_thermostat"], R["hot_inlet_aware"]
@@ -324,6 +326,9 @@ def update_readme(path: Path, report: dict) -> None:
     if not pat.search(text):
         raise SystemExit(f"{path}: no {MARK_BEGIN} ... {MARK_END} block to replace")
     path.write_text(pat.sub(lambda _: readme_block(report), text))
+
+
+COMMITTED_JSON = Path(__file__).resolve().parent / "data" / "findings.json"
 
 
 def main(argv=None) -> int:

@@ -43,7 +43,7 @@ VALIDATION_CYCLE = "hwfet"
 RATE_GRID_MPS = (5.0, 10.0, 24.0, 50.0, 80.0, 120.0)
 DEFAULT_V_RANGE = (2.0, 120.0)
 #: independent excitation runs of the training data, and the hold range of a fan level (s)
-DEFAULT_RUNS = 16
+DEFAULT_RUNS = 24
 DEFAULT_HOLD_S = (20, 100)
 
 
@@ -328,12 +328,13 @@ def load_run(path: str | Path, sample_s: float = 1.0):
     return Recording(*(cols[c] for c in COLUMNS))
 
 
-def run_from_recording(src: Path, out_dir: Path, fit_m: bool = False, verbose: bool = True) -> dict:
+def run_from_recording(src: Path, out_dir: Path, fit_m: bool = False, verbose: bool = True,
+                       fit_a3: bool = False) -> dict:
     """Fit the control model to a recorded run; writes control_model.yaml + identification.json."""
     from ecu_ctrl import identification as ident
 
     rec = load_run(src)
-    res = ident.fit_control_model(rec, "three", fit_m=fit_m)
+    res = ident.fit_control_model(rec, "three", fit_m=fit_m, fix=() if fit_a3 else ("a3",))
     out_dir.mkdir(parents=True, exist_ok=True)
     res.params.save(out_dir / "control_model.yaml")
     v = rec.velocity_mps[rec.velocity_mps > 0]
@@ -372,7 +373,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     if args.source:
-        run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m)
+        run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m, fit_a3=args.fit_a3)
     else:
         run_identification(Path(args.out), PlantConfig(parameters=args.parameters, initial_soc=0.85),
                            args.seed, args.fit_m, (args.v_min, args.v_max), fit_a3=args.fit_a3,

@@ -246,8 +246,14 @@ def _stderr(r: np.ndarray, jac_ratio: np.ndarray, scale: np.ndarray) -> np.ndarr
     n, p = jac_ratio.shape
     s2 = float(r @ r) / max(n - p, 1)
     rho = float(np.clip(np.dot(r[1:], r[:-1]) / max(float(r @ r), 1e-300), 0.0, 0.999))
-    cov = s2 * np.linalg.pinv(jac_ratio.T @ jac_ratio) * (1.0 + rho) / (1.0 - rho)
-    return np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.abs(scale)
+    # (J^T J)^-1 by the SVD of J; a direction the data do not see (singular value ~0) has an
+    # infinite variance - a pseudo-inverse would silently report it as exactly known
+    _, sv, vt = np.linalg.svd(jac_ratio, full_matrices=False)
+    inv = np.where(sv > sv.max() * 1e-10, 1.0 / np.maximum(sv, 1e-300), np.inf) if sv.size else sv
+    with np.errstate(invalid="ignore"):
+        var = np.sum((vt.T * inv[None, :]) ** 2, axis=1)
+    var = np.where(np.isnan(var), np.inf, var)
+    return np.sqrt(s2 * var * (1.0 + rho) / (1.0 - rho)) * np.abs(scale)
 
 
 def profile_interval(rec: Recording, p0: ControlModelParams, name: str, others: list[str],

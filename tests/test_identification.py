@@ -121,3 +121,82 @@ def test_recording_errors_name_the_problem(tmp_path):
         Recording(t[::-1], cur, vel, tin, np.full(10, 30.0))
     with pytest.raises(ValueError, match="variant"):
         fit_control_model(record(TRUE), "seven")
+
+
+# ---------------------------------------------------------------- well-posedness (issue 12)
+def test_an_undeterminable_a3_is_held_and_given_an_interval_not_left_on_its_bound():
+    """With the thesis's A3 and fan speeds >= 2 m/s, exp(A3/V) is within 0.3 % of 1: the data
+    cannot determine A3.  The fit must say so, hold it and report an interval that holds the
+    true value, and still recover A1, A2."""
+    true = ControlModelParams(a1=5.2e-6, a2=1.9e-4, m=0.6)            # A3 = eq. 3.21's -4.76e-3
+    t, cur, _, tin = excitation()
+    vel = np.repeat(np.exp(np.random.default_rng(3).uniform(np.log(2.0), np.log(120.0), t.size // 100 + 1)),
+                    100)[:t.size]
+    temp = simulate(true, t, cur, vel, tin, 27.0) + np.random.default_rng(4).normal(0.0, 0.02, t.size)
+    res = fit_control_model(Recording(t, cur, vel, tin, temp), "three",
+                            initial=ControlModelParams(a3=-0.05))           # start 10x off
+    assert "a3" in res.fixed and "not determinable" in res.fixed["a3"]
+    lo, hi = res.interval["a3"]
+    assert lo <= true.a3 <= hi
+    assert res.params.a1 == pytest.approx(true.a1, rel=0.01)
+    assert res.params.a2 == pytest.approx(true.a2, rel=0.01)
+    assert set(res.stderr) == {"a1", "a2"}
+
+
+def test_standard_errors_grow_with_the_noise_and_an_unseen_direction_is_infinite():
+    true = ControlModelParams(a1=5.2e-6, a2=1.9e-4, a3=-6.1e-3, m=0.6)
+    se = [fit_control_model(record(true, noise_k=n), "three", initial=ControlModelParams(m=0.6)).stderr
+          for n in (0.02, 0.2)]
+    for k in ("a1", "a2", "a3"):
+        assert 0 < se[0][k] < se[1][k], k
+    for k in ("a1", "a2"):
+        assert se[1][k] < 0.05 * abs(getattr(true, k)), k
+    from ecu_ctrl.identification import _stderr
+
+    jac = np.column_stack([np.ones(50), np.zeros(50)])           # the 2nd parameter has no effect
+    se = _stderr(np.full(50, 0.1), jac, np.array([1.0, 1.0]))
+    assert np.isfinite(se[0]) and se[1] == np.inf
+
+
+@pytest.fixture(scope="module")
+def thesis_training():
+    from btms_hil.identify import to_recording, training_recording
+    from plant_sim.config import PlantConfig
+
+    cfg = PlantConfig(parameters="thesis", initial_soc=0.85)
+    return {seed: to_recording(training_recording(cfg, seed)) for seed in (1, 2, 3)}
+
+
+@pytest.mark.slow
+def test_identification_is_stable_across_seeds_and_initial_guesses(thesis_training):
+    """Issue 12: spread < 2 % on the determined parameters (A1, A2; A3 held, m = 0.6)."""
+    fits = [fit_control_model(rec, "three", fix=("a3",)) for rec in thesis_training.values()]
+    for k in ("a1", "a2"):
+        vals = np.array([getattr(f.params, k) for f in fits])
+        assert np.ptp(vals) / vals.mean() < 0.02, (k, vals)
+    rec = thesis_training[1]
+    starts = [ControlModelParams(a1=ControlModelParams().a1 * f, a2=ControlModelParams().a2 / f) for f in (0.3, 3.0)]
+    again = [fit_control_model(rec, "three", fix=("a3",), initial=p0) for p0 in starts]
+    for k in ("a1", "a2"):
+        ref = getattr(fits[0].params, k)
+        assert all(getattr(g.params, k) == pytest.approx(ref, rel=1e-3) for g in again), k
+
+
+@pytest.mark.slow
+def test_identification_from_a_recorded_mil_run(tmp_path):
+    """`btms identify --from RUN`: a MIL run folder (timeseries.csv) is a recording; the fitted
+    model reproduces the run and lands near the designed experiment's model (the NMPC run's fan
+    only spans 17-24 m/s, so A2's speed law is extrapolated - hence the 15 %)."""
+    from btms_hil.identify import run_from_recording
+    from btms_hil.mil import run_mil
+    from btms_hil.scenario import load_scenario
+
+    scn = load_scenario("udds_warm_nmpc")
+    run_mil(scn, tmp_path / "run", progress=False)
+    out = run_from_recording(tmp_path / "run", tmp_path / "ident", verbose=False)
+    res = out["fit"]
+    assert "a3" in res.fixed and res.error_pct < 0.5
+    packaged = ControlModelParams.load(scn.resolve(scn.control_model))
+    assert res.params.a1 == pytest.approx(packaged.a1, rel=0.15)
+    assert res.params.a2 == pytest.approx(packaged.a2, rel=0.15)
+    assert ControlModelParams.load(tmp_path / "ident" / "control_model.yaml").a1 == res.params.a1

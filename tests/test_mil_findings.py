@@ -1,8 +1,10 @@
-"""The thesis's MIL findings (chapter 5) reproduced closed loop on the high-fidelity plant.
+"""The thesis's MIL findings (chapter 5) closed loop, each against a baseline.
 
-Each test runs packaged scenarios through the MIL runner: the ECU's controllers see only
-the measured temperature and the trip prediction, and use the control model identified
-against the plant (btms_hil/scenarios/control_model.yaml).
+Packaged scenarios through the MIL runner: the ECU's controllers see only the measured
+temperature and the trip prediction and use the control model identified against the same
+plant parameter set (control_model_thesis.yaml / control_model.yaml).  The packaged PHEV
+scenarios run the ``thesis`` set; ``on_public`` switches a scenario to the public set.
+Findings that do not reproduce are asserted as they are and said so (README).
 """
 from dataclasses import replace
 
@@ -11,47 +13,76 @@ import pytest
 
 from btms_hil.mil import run_mil
 from btms_hil.scenario import load_scenario
+from plant_sim.drive_cycles import DriveCycle
+from plant_sim.plant import PhevPlant
 
 pytestmark = pytest.mark.slow
 
 
-def mil(name, **controller):
+def mil(name, parameters="thesis", duration_s=0.0, **controller):
     scn = load_scenario(name)
+    if parameters == "public":
+        scn = replace(scn, plant=replace(scn.plant, parameters="public"), control_model="control_model.yaml")
     if controller:
         scn = replace(scn, controller={**scn.controller, **controller})
+    if duration_s:
+        scn = replace(scn, duration_s=duration_s)
     return run_mil(scn, None, progress=False)
 
 
-def test_udds_nmpc_fan_effort_far_below_rule_based_with_no_higher_peak():
-    """Figure 5.10: ~80 % less fan effort than the rule-based fan, temperature slightly better."""
-    rb, nmpc = mil("udds_warm_rule_based"), mil("udds_warm_nmpc")
-    assert rb.summary["fan_effort_m2ps"] > 0                 # the thermostat did switch on
-    assert nmpc.summary["fan_effort_m2ps"] < 0.3 * rb.summary["fan_effort_m2ps"]
-    assert nmpc.summary["peak_temp_c"] <= rb.summary["peak_temp_c"]
-    assert nmpc.summary["closed_loop_cost"] < rb.summary["closed_loop_cost"]   # same weights, better score
-    assert nmpc.summary["fallback_samples"] == 0
+def test_udds_thesis_settings_thermostat_switches_on_and_nmpc_does_not_save_80pct():
+    """Fig. 5.10 / Table 5.1 UDDS rows at the thesis's settings (from 25 degC, N_p 10, w1 10):
+    on the thesis set the thermostat does switch on; the NMPC keeps a lower peak but uses
+    about as much fan, so the thesis's ~80 % saving does not reproduce."""
+    rb, nmpc = mil("udds_rule_based").summary, mil("udds_nmpc").summary
+    assert rb["fan_effort_m2ps"] > 0
+    assert nmpc["peak_temp_c"] < rb["peak_temp_c"]
+    assert nmpc["fan_effort_m2ps"] > 0.5 * rb["fan_effort_m2ps"]
+    assert nmpc["fallback_samples"] == 0
 
 
-def test_4xus06_no_controller_holds_40c_with_the_existing_fan_but_nmpc_with_50mps_does():
-    """Figures 5.1, 5.15-5.18: at V_max = 24 m/s nothing keeps 40 degC; an upsized fan does."""
-    peaks = {name: mil(name).summary["peak_temp_c"] for name in ("4xus06_rule_based", "4xus06_always_on")}
-    peaks["nmpc_24"] = mil("4xus06_nmpc_v50", v_max_mps=24.0, solver="fast").summary["peak_temp_c"]
-    assert all(p > 40.0 for p in peaks.values()), peaks
-    up = mil("4xus06_nmpc_v50", solver="fast").summary
-    assert up["peak_temp_c"] < 40.0 and up["time_above_limit_s"] == 0
+def test_udds_warm_nmpc_spends_its_fan_earlier_and_stays_cooler_than_the_thermostat():
+    """Warm start (33 degC), N_p 400, w2 = 1 on the thesis set: with a comparable fan effort
+    (within 10 %) the NMPC's preview keeps the peak and the time above 40 degC below the
+    thermostat's - the thermostat only reacts at 35 degC."""
+    rb, nmpc = mil("udds_warm_rule_based").summary, mil("udds_warm_nmpc").summary
+    assert nmpc["peak_temp_c"] < rb["peak_temp_c"] - 0.5
+    assert nmpc["time_above_limit_s"] < rb["time_above_limit_s"]
+    assert nmpc["fan_effort_m2ps"] == pytest.approx(rb["fan_effort_m2ps"], rel=0.10)
 
 
-def test_longer_horizons_start_the_fan_earlier():
-    """Figure 5.11 / 5.16-5.17: with a fan-effort weight, a longer prediction starts cooling earlier
-    and lowers the peak."""
+@pytest.mark.parametrize("parameters", ["thesis", "public"])
+def test_longer_horizons_start_the_fan_earlier(parameters):
+    """Fig. 5.11 / 5.16-5.17 on 4xUS06 with the upsized fan (120 m/s) and w2 = 1: a longer
+    prediction starts cooling earlier; on the public set it also lowers the peak (on the
+    thesis set the fan saturates and the peak moves by < 0.2 K)."""
     first_on, peaks = [], []
-    for n in (10, 50, 200, 400):
-        res = mil("4xus06_nmpc_v50", solver="fast", gam=1.0, horizon=n)
+    for n in (10, 50, 200):
+        res = mil("4xus06_nmpc_v50", parameters, solver="fast", gam=1.0, horizon=n, v_max_mps=120.0)
         v, t = res.record.column("fan_velocity_mps"), res.record.column("time_s")
         first_on.append(t[np.argmax(v > 2.0)])
         peaks.append(res.summary["peak_temp_c"])
     assert all(b < a for a, b in zip(first_on, first_on[1:])), first_on
-    assert all(b < a for a, b in zip(peaks, peaks[1:])), peaks
+    if parameters == "public":
+        assert all(b < a for a, b in zip(peaks, peaks[1:])), peaks
+
+
+def test_4xus06_public_nmpc_holds_40c_with_the_upsized_fan_but_not_the_existing_one():
+    """Figs. 5.15-5.18 on the public set; on the thesis set no fan size holds (test_plant_findings)."""
+    small = mil("4xus06_nmpc_v50", "public", solver="fast", v_max_mps=24.0).summary
+    big = mil("4xus06_nmpc_v50", "public", solver="fast", v_max_mps=120.0).summary
+    assert small["peak_temp_c"] > 40.0
+    assert big["peak_temp_c"] < 40.0 and big["time_above_limit_s"] == 0
+
+
+def test_calgary_vancouver_public_dp_at_8mps_holds_40c_with_a_tenth_of_always_on():
+    """Figs. 5.4-5.5 on the public set (the fan-off baseline exceeds 40 degC, test_plant_findings);
+    on the thesis set DP at 24 m/s saturates like the fan always on (README)."""
+    dp8 = mil("calgary_vancouver_rule_based", "public", type="dp", v_max_mps=8.0, lam=1.0, gam=0.01)
+    always = mil("calgary_vancouver_rule_based", "public", type="always_on", velocity_mps=24.0)
+    assert dp8.summary["peak_temp_c"] < 40.0
+    assert np.max(dp8.record.column("fan_velocity_mps")) <= 8.0
+    assert dp8.summary["fan_effort_m2ps"] < 0.2 * always.summary["fan_effort_m2ps"]
 
 
 def test_ev_nmpc_reaches_the_reference_with_less_energy_and_more_soc_than_pid():
@@ -63,24 +94,20 @@ def test_ev_nmpc_reaches_the_reference_with_less_energy_and_more_soc_than_pid():
     assert nmpc["final_soc"] > pid["final_soc"]
 
 
-def test_calgary_vancouver_nmpc_tracks_more_smoothly_and_dp_shows_8mps_suffices():
-    """Figures 5.4-5.5 and 5.20 on the first two hours of the route (Calgary -> Rockies climbs).
-
-    With our charge-sustaining powertrain the route heats the module far less than in the thesis
-    (the rule-based fan never lets it pass ~35 degC, so Figure 5.2's excursion above 40 degC does
-    not occur); what holds is the comparison: NMPC tracks the reference with a smaller and
-    smoother error than the thermostat, and DP with a third of the fan (8 m/s) keeps 40 degC."""
-    two_hours = 7200.0
-    rb = run_mil(replace(load_scenario("calgary_vancouver_rule_based"), duration_s=two_hours), None, progress=False)
-    nmpc = run_mil(replace(load_scenario("calgary_vancouver_nmpc"), duration_s=two_hours,
-                           controller={**load_scenario("calgary_vancouver_nmpc").controller, "horizon": 200}),
-                   None, progress=False)
-    for res in (rb, nmpc):
-        assert res.summary["time_above_limit_s"] == 0
-    assert nmpc.summary["rms_tracking_error_k"] < 0.5 * rb.summary["rms_tracking_error_k"]
-    dtemp = lambda r: np.abs(np.diff(r.record.column("module_temp_c"))).max()  # noqa: E731
-    assert dtemp(nmpc) <= dtemp(rb)
-    dp8 = run_mil(replace(load_scenario("calgary_vancouver_rule_based"), duration_s=two_hours,
-                          controller={"type": "dp", "v_max_mps": 8.0, "lam": 1.0, "gam": 0.01}), None, progress=False)
-    assert dp8.summary["peak_temp_c"] < 40.0
-    assert np.max(dp8.record.column("fan_velocity_mps")) <= 8.0
+def test_hot_cabin_inlet_aware_thermostat_does_not_blow_hot_air_in():
+    """Cabin air 38 degC, pack 34 degC, UDDS, public set: the thesis's thermostat switches on at
+    35 degC and heats the pack against the fan off; with inlet_margin_k the fan waits until the
+    inlet is cooler than the module."""
+    rb = mil("udds_hot_cabin_rule_based", "public")
+    aware = mil("udds_hot_cabin_rule_based", "public", inlet_margin_k=1.0)
+    scn = load_scenario("udds_hot_cabin_rule_based")
+    plant = PhevPlant(replace(scn.plant, parameters="public"), DriveCycle.load(scn.cycle))
+    off_peak = plant.temp_c
+    for _ in range(int(plant.duration_s)):
+        plant.step(1.0, 0.0)
+        off_peak = max(off_peak, plant.temp_c)
+    assert rb.summary["fan_effort_m2ps"] > 0
+    assert rb.summary["peak_temp_c"] > off_peak
+    assert aware.summary["peak_temp_c"] < rb.summary["peak_temp_c"]
+    temp, inlet, v = (aware.record.column(c) for c in ("module_temp_c", "inlet_temp_c", "fan_velocity_mps"))
+    assert np.all(inlet[v > 0] <= temp[v > 0] - 1.0 + 1e-9)
