@@ -1,6 +1,7 @@
 """The thesis's chapter-5 findings, each against a baseline that must behave differently.
 
-``btms findings [--parameters thesis|public] [--out DIR] [--jobs N]`` runs every finding's
+``btms findings [--parameters thesis public] [--out DIR] [--jobs N] [--readme README.md]``
+(``--from-json FILE`` re-renders the tables from an existing findings.json) runs every finding's
 runs in a process pool and writes ``findings.json`` and ``findings.md`` (thesis value,
 ours, baseline, verdict).  A finding is *reproduced* only when our run shows the thesis's
 behaviour and the baseline does not (e.g. "the fan always on at 24 m/s keeps 40 degC on
@@ -286,7 +287,8 @@ def _md_table(rows: list[dict], parameters: str) -> str:
             verdict = "**not reproduced**"
         else:
             verdict = "**not discriminating** (baseline behaves the same)"
-        lines.append(f"| {f['claim']} (Fig. {f['figure']}) | {f['thesis']} | {f['ours']} | {f['baseline']} | {verdict} |")
+        ref = f"Fig. {f['figure']}" if f["figure"][:1].isdigit() else f["figure"]
+        lines.append(f"| {f['claim']} ({ref}) | {f['thesis']} | {f['ours']} | {f['baseline']} | {verdict} |")
     return "\n".join(lines)
 
 
@@ -338,7 +340,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/findings", help="folder for findings.json and findings.md")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--readme", help="rewrite the findings block of this README from the results")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="render the tables (and --readme) from an existing findings.json instead of running")
     args = ap.parse_args(argv)
+    if args.from_json:
+        report = json.loads(Path(args.from_json).read_text())
+        print(markdown(report))
+        if args.readme:
+            update_readme(Path(args.readme), report)
+            print(f"rewrote the findings block of {args.readme}")
+        return 0
     if args.jobs < 1:
         print(f"btms findings: --jobs: must be >= 1 (got {args.jobs})", file=sys.stderr)
         return 2

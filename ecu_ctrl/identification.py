@@ -251,8 +251,8 @@ def _stderr(r: np.ndarray, jac_ratio: np.ndarray, scale: np.ndarray) -> np.ndarr
     _, sv, vt = np.linalg.svd(jac_ratio, full_matrices=False)
     inv = np.where(sv > sv.max() * 1e-10, 1.0 / np.maximum(sv, 1e-300), np.inf) if sv.size else sv
     with np.errstate(invalid="ignore"):
-        var = np.sum((vt.T * inv[None, :]) ** 2, axis=1)
-    var = np.where(np.isnan(var), np.inf, var)
+        terms = np.where(np.abs(vt.T) < 1e-15, 0.0, (vt.T * inv[None, :]) ** 2)
+    var = np.sum(terms, axis=1)
     return np.sqrt(s2 * var * (1.0 + rho) / (1.0 - rho)) * np.abs(scale)
 
 

@@ -40,7 +40,7 @@ def test_sweep_quick_prints_table_5_1_rows(tmp_path):
 
 @pytest.mark.slow
 def test_identify_writes_parameters_the_ecu_loads(tmp_path):
-    r = btms("identify", "--out", str(tmp_path))
+    r = btms("identify", "--out", str(tmp_path), "--no-interval")
     assert r.returncode == 0, r.stderr
     p = ControlModelParams.load(tmp_path / "control_model.yaml")
     assert p.a1 > 0 and p.a2 > 0 and 0.1 < p.m < 2.0
@@ -48,3 +48,12 @@ def test_identify_writes_parameters_the_ecu_loads(tmp_path):
     errors = {row["cycle"]: row["error_pct"] for row in report["validation"]}
     assert set(errors) == {"ftp75", "udds", "us06", "hwfet"}            # hwfet: not in the fit
     assert all(e < 2.0 for e in errors.values()), errors     # thesis: 0.474, 0.776, 1.56 %
+
+
+def test_new_commands_reject_bad_input_with_one_line_and_status_2(tmp_path):
+    r = btms("identify", "--from", str(tmp_path))                 # a folder without a run
+    assert r.returncode == 2 and "timeseries.csv" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = btms("findings", "--jobs", "0")
+    assert r.returncode == 2 and "--jobs" in r.stderr
+    r = btms("identify", "--v-min", "5", "--v-max", "2")
+    assert r.returncode == 2 and "v_min" in r.stderr

@@ -66,7 +66,7 @@ def test_identification_on_the_thesis_set_lands_on_eq_3_21(thesis_recording):
 
 def test_identification_on_the_public_set_does_not(thesis_recording):
     """The baseline: the public plant is far from eq. 3.21 (which is why the thesis set exists)."""
-    a1, a2 = fit_a1_a2(training_recording(PlantConfig(parameters="public", initial_soc=0.85), seed=7))
+    a1, a2 = fit_a1_a2(training_recording(PlantConfig(parameters="public", initial_soc=0.85), seed=7, runs=4))
     assert a1 < 0.3 * THESIS_A1 and a2 < 0.7 * THESIS_A2
 
 
