@@ -1,0 +1,11 @@
+# The thesis's HIL experiment (section 5.2.2, Figs. 5.21-5.23): us06 with the adaptive cost
+# (eqs. 4.27-4.28, lambda_1 = a + b exp(T - T_ref); a = b = 1 as the thesis gives no values) and the
+# GMRES-based solver (C/GMRES), HIL against MIL.  N_p 30 s is our choice (the thesis is silent);
+# thesis turnaround 10 us - 1 ms.  Real time (1x) as on the thesis's bench.
+name: hil_us06_adaptive_cgmres
+platform: phev
+cycle: us06
+plant: {model: high_fidelity, parameters: thesis, cabin_temp_c: 25.0, initial_temp_c: 25.0, initial_soc: 0.85}
+controller: {type: nmpc, solver: cgmres, cost: adaptive, adaptive_a: 1.0, adaptive_b: 1.0, horizon: 30, lam: 1.0, gam: 0.001, v_max_mps: 24.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: 1.0}
+control_model: control_model_thesis.yaml   # identified against the thesis set (btms identify --parameters thesis)
