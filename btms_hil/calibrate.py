@@ -222,7 +222,10 @@ def main(argv=None) -> int:
           ", ".join(f"{v} m/s {e:+.1f}" for v, e in info["cooling_rate_vs_eq321_pct"].items()))
     print("changed parameter            public      thesis      ratio")
     for name, pub, new in pset.changed():
-        print(f"{name:<28} {pub:<11.5g} {new:<11.5g} {new / pub:.4f}")
+        if isinstance(pub, bool):
+            print(f"{name:<28} {str(pub):<11} {str(new):<11} -")
+        else:
+            print(f"{name:<28} {pub:<11.5g} {new:<11.5g} {new / pub:.4f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(to_yaml(pset, info, args.seed))

@@ -41,7 +41,9 @@ def rule_based(temp_c, on, v_on=24.0):
 def test_4xus06_more_fan_gives_a_lower_peak_on_both_sets():
     for p in ("thesis", "public"):
         peaks = [_run("4xus06", always(v), p)[0] for v in (24.0, 50.0, 100.0, 120.0)]
-        assert all(b < a for a, b in zip(peaks, peaks[1:])), (p, peaks)
+        # strictly lower, except between runs both stopped at 95 degC (thesis set, 24 and 50 m/s)
+        assert all(b < a or min(a, b) >= 95.0 for a, b in zip(peaks, peaks[1:])), (p, peaks)
+        assert peaks[-1] < 95.0
 
 
 def test_4xus06_fig_5_1_on_the_public_set_only_half_holds():

@@ -125,12 +125,19 @@ def test_cd_switches_to_cs_at_the_floor_and_sustains_soc():
     tail = pr.soc[cs[0]:]
     assert tail.min() >= st.soc_cs_target - st.soc_cs_band - 0.01
     assert abs(pr.final_soc - st.soc_cs_target) < 0.06
-    # CS over the whole route: battery net energy ~0, SOC stays in a narrow band
+    # CS over the whole route: battery net energy ~0, SOC stays in a narrow band.  Net terminal
+    # energy on the straight-line route; with the climbs concentrated at 7 % the descents push
+    # far more regen through the battery, whose I^2 R losses make the net terminal energy
+    # larger (~1.3 kWh), so there only the SOC window is checked.
+    lin = PT.current_profile(DriveCycle.load("calgary_vancouver_linear"), st.soc_cs_target, 25.0)
+    assert np.all(lin.mode == MODE_CS)
+    assert abs(lin.power_w.sum() / 3.6e6) < 1.0
     cv = PT.current_profile(DriveCycle.load("calgary_vancouver"), st.soc_cs_target, 25.0)
-    assert np.all(cv.mode == MODE_CS)
-    assert abs(cv.power_w.sum() / 3.6e6) < 1.0
-    assert cv.soc.min() >= st.soc_min and cv.soc.max() <= st.soc_max
-    _check_bookkeeping(cv)
+    for prof in (lin, cv):
+        assert np.all(prof.mode == MODE_CS)
+        assert prof.soc.min() >= st.soc_min and prof.soc.max() <= st.soc_max
+        assert abs(prof.final_soc - st.soc_cs_target) < 0.03
+        _check_bookkeeping(prof)
 
 
 def test_regen_is_limited_and_friction_takes_the_rest():
