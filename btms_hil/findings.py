@@ -1,7 +1,8 @@
 """The thesis's chapter-5 findings, each against a baseline that must behave differently.
 
 ``btms findings [--parameters thesis public] [--out DIR] [--jobs N] [--readme README.md]``
-(``--from-json FILE`` re-renders the tables from an existing findings.json) runs every finding's
+(``--from-json FILE`` re-derives the verdicts and tables from the runs stored in an existing
+findings.json, without running) runs every finding's
 runs in a process pool and writes ``findings.json`` and ``findings.md`` (thesis value,
 ours, baseline, verdict).  A finding is *reproduced* only when our run shows the thesis's
 behaviour and the baseline does not (e.g. "the fan always on at 24 m/s keeps 40 degC on
@@ -30,6 +31,8 @@ from dataclasses import replace
 from pathlib import Path
 
 LIMIT_C = 40.0
+#: "less fan effort" needs at least this relative saving (0.3 % less is the fan always on)
+EFFORT_MARGIN = 0.05
 STOP_C = 95.0
 CV = "calgary_vancouver"
 SENSITIVITY_GRADES_PCT = (4, 7, 10)
@@ -154,6 +157,10 @@ def _holds(r):
     return r["peak_temp_c"] <= LIMIT_C and not r.get("stopped_at_95c")
 
 
+def _less(run, baseline) -> bool:
+    return run["fan_effort_m2ps"] < (1.0 - EFFORT_MARGIN) * baseline["fan_effort_m2ps"]
+
+
 def findings(runs: dict) -> list[dict]:
     """Each finding: thesis claim and value, ours, baseline, verdict (reproduced or not)."""
     R = runs
@@ -179,14 +186,13 @@ def findings(runs: dict) -> list[dict]:
             "effort than always-on", "holds 40, less effort",
             f"{_peak_above(d)}, effort {d['fan_effort_m2ps']:.3g} m^2/s",
             f"always on 24: {_peak_above(on24)}, effort {on24['fan_effort_m2ps']:.3g}",
-            _holds(d) and d["fan_effort_m2ps"] < on24["fan_effort_m2ps"],
-            not _holds(on24) or on24["fan_effort_m2ps"] > d["fan_effort_m2ps"])
+            _holds(d) and _less(d, on24), not _holds(on24) or _less(d, on24))
     n = R["cv_nmpc"]
     add("cv_nmpc_table51", "Table 5.1", "Calgary-Vancouver: NMPC (N_p 800) holds 40 degC with less fan than "
         "always-on and less time above 40 than the thermostat", "holds 40, less fan",
         f"{_peak_above(n)}, effort {n['fan_effort_m2ps']:.3g}",
         f"always on: effort {on24['fan_effort_m2ps']:.3g}; thermostat {th['time_above_limit_s']:.0f} s above 40",
-        _holds(n) and n["fan_effort_m2ps"] < on24["fan_effort_m2ps"],
+        _holds(n) and _less(n, on24),
         n["time_above_limit_s"] < th["time_above_limit_s"] or not _holds(th))
     n2 = R["cv_nmpc_n200"]
     add("cv_longer_horizon", "5.19", "Calgary-Vancouver: a longer NMPC horizon does better (800 vs 200 s)",
@@ -209,8 +215,7 @@ def findings(runs: dict) -> list[dict]:
         "effort than always-on at that size", "holds 40, less effort",
         f"{_peak_above(u)}, effort {u['fan_effort_m2ps']:.3g}",
         f"always on 120: {_peak_above(a120)}, effort {a120['fan_effort_m2ps']:.3g}",
-        _holds(u) and u["fan_effort_m2ps"] < a120["fan_effort_m2ps"],
-        not _holds(a120) or a120["fan_effort_m2ps"] > u["fan_effort_m2ps"])
+        _holds(u) and _less(u, a120), not _holds(a120) or _less(u, a120))
     hs = [R[f"us06_nmpc120_n{k}"] for k in (10, 50, 200, 400)]
     mono = all(b["peak_temp_c"] <= a["peak_temp_c"] + 0.05 for a, b in zip(hs, hs[1:]))
     add("horizon_effect", "5.11, 5.16-5.17", "4xUS06 (120 m/s, w2 = 1): longer horizons start the fan earlier "
@@ -344,7 +349,13 @@ def main(argv=None) -> int:
                     help="render the tables (and --readme) from an existing findings.json instead of running")
     args = ap.parse_args(argv)
     if args.from_json:
-        report = json.loads(Path(args.from_json).read_text())
+        path = Path(args.from_json)
+        report = json.loads(path.read_text())
+        for rep in report["sets"].values():          # verdicts from the stored runs, current rules
+            rep["findings"] = findings(rep["runs"])
+            rep["sensitivity"] = sensitivity(rep["runs"])
+        path.write_text(json.dumps(report, indent=1, default=float) + "\n")
+        path.with_suffix(".md").write_text(markdown(report))
         print(markdown(report))
         if args.readme:
             update_readme(Path(args.readme), report)
