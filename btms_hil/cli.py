@@ -102,6 +102,18 @@ def cmd_identify(args) -> int:
     return identify_main(args.rest)
 
 
+def cmd_calibrate(args) -> int:
+    from .calibrate import main as calibrate_main
+
+    return calibrate_main(args.rest)
+
+
+def cmd_findings(args) -> int:
+    from .findings import main as findings_main
+
+    return findings_main(args.rest)
+
+
 def cmd_demo(args) -> int:
     from .demo import main as demo_main
 
@@ -152,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
+            ("calibrate", cmd_calibrate, "re-derive the 'thesis' plant parameter set from eq. 3.21"),
+            ("findings", cmd_findings, "run the thesis's findings against their baselines; findings.json + table"),
             ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU"),
             ("export-mdf", cmd_export_mdf, "a run's bus log decoded with the DBC into MF4 signals with units"),
             ("campaign", cmd_campaign, "a matrix of MIL runs on Dask, results in one Parquet table")):
@@ -166,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
                "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu,
-               "export-mdf": cmd_export_mdf, "campaign": cmd_campaign}
+               "export-mdf": cmd_export_mdf, "campaign": cmd_campaign,
+               "calibrate": cmd_calibrate, "findings": cmd_findings}
 
 
 def main(argv=None) -> int:

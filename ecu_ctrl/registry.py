@@ -57,6 +57,9 @@ class RuleBasedConfig(PhevScore):
     on_temp_c: float = spec(35.0, range=(-40.0, 80.0), doc="fan on at (Zolot et al.; Autonomie)")
     off_temp_c: float = spec(33.0, range=(-40.0, 80.0), doc="fan off at")
     v_max_mps: float = spec(24.0, range=(0.0, 300.0), open_range=(True, False), doc="the fan's 'on' velocity")
+    inlet_margin_k: float | None = spec(None, range=(0.0, 20.0),
+                                        doc="unset: the thesis's thermostat; K: fan only while the inlet "
+                                            "(cabin) air is that much cooler than the module")
 
     def check(self) -> None:
         super().check()
@@ -226,7 +229,7 @@ class ControllerSpec:
 def _rule_based(s: RuleBasedConfig, phev, ev, trip):
     from .rule_based import RuleBasedController
 
-    return RuleBasedController(s.on_temp_c, s.off_temp_c, s.v_max_mps, s.sample_s)
+    return RuleBasedController(s.on_temp_c, s.off_temp_c, s.v_max_mps, s.sample_s, s.inlet_margin_k)
 
 
 def _always_on(s: AlwaysOnConfig, phev, ev, trip):

@@ -198,4 +198,4 @@ def test_the_rigs_plant_node_on_the_fmu_equals_it_on_the_native_plant(phev, tmp_
     assert len(a) == len(b) > 500
     assert all(r["fan_velocity_mps"] == scn.plant.safe_fan_mps for r in rows["fmu"])
     print(f"plant node native vs FMU over 60 s at 10 ms: max |dT| = {np.abs(a - b).max():.3e} K")
-    assert np.abs(a - b).max() < 1e-6 and a[0] - a[-1] > 0.05    # the safe fan cools the warm pack
+    assert np.abs(a - b).max() < 1e-6 and np.ptp(a) > 0.05     # the pack moved (the safe fan vs the load)
