@@ -65,8 +65,9 @@ def plant_run(parameters: str, cycle: str, policy: str, velocity_mps: float = 24
         if plant.temp_c >= STOP_C:
             stopped = True
             break
+    i = plant.load.current_a
     return {"peak_temp_c": peak, "time_above_limit_s": above, "fan_effort_m2ps": effort,
-            "stopped_at_95c": stopped}
+            "stopped_at_95c": stopped, "rms_current_a": float((i @ i / i.size) ** 0.5)}
 
 
 def mil_run(parameters: str, scenario: str, duration_s: float = 0.0, controller: dict | None = None,
@@ -315,6 +316,12 @@ def markdown(report: dict) -> str:
         parts.append("")
         parts.append(_md_sensitivity(rep["sensitivity"], name))
         parts.append("")
+        rms = {k.split("_")[0]: r["rms_current_a"] for k, r in rep["runs"].items()
+               if k in ("udds_thermostat", "us06_always24", "cv_off") and "rms_current_a" in r}
+        if rms:
+            names = {"udds": "UDDS", "us06": "4xUS06", "cv": "Calgary-Vancouver"}
+            parts.append("Cell RMS current: " + ", ".join(f"{names[k]} {v:.0f} A" for k, v in rms.items()) + ".")
+            parts.append("")
         n = sum(f["reproduced"] for f in rep["findings"])
         parts.append(f"`{name}`: {n} of {len(rep['findings'])} findings reproduced "
                      f"(wall {rep['wall_s']:.0f} s with {rep['jobs']} workers, load {rep['load_avg'][0]:.1f}).")
