@@ -2,7 +2,7 @@
 
 Packaged scenarios through the MIL runner: the ECU's controllers see only the measured
 temperature and the trip prediction and use the control model identified against the same
-plant parameter set (control_model_thesis.yaml / control_model.yaml).  The packaged PHEV
+plant parameter set (packaged control_model_thesis / control_model).  The packaged PHEV
 scenarios run the ``thesis`` set; ``on_public`` switches a scenario to the public set.
 Findings that do not reproduce are asserted as they are and said so (README).
 """
