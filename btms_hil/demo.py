@@ -1,7 +1,10 @@
 """The README's main job: a short HIL demo on the embedded defaults, ending with its report.
 
-Plant and ECU run as two OS processes on SocketCAN ``vcan0`` (packaged scenario
-``demo``: the first 120 s of UDDS in real time, NMPC with the fast solver).  Where
+Plant and ECU run as two OS processes on SocketCAN ``vcan0`` (packaged scenario ``demo``: the
+first 300 s of UDDS on the thesis-calibrated plant from a warm pack, NMPC with the fast solver
+and its trip preview), then the thermostat runs the same scenario in MIL beside it, so the
+report shows what prediction buys: the fan ramps before the hill, less time above 40 degC and
+less fan effort (the table and ``demo_comparison.png``).  Where
 this kernel has no vcan, the same two processes run inside the throw-away VM
 (``launch_scripts/vcan-vm``) and the report is written on the host afterwards; where
 neither is possible, both nodes run as threads on python-can's ``virtual`` bus and
@@ -9,10 +12,11 @@ the first line says so.
 """
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 from pathlib import Path
+
+from dbc.node_runtime import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "launch_scripts"
@@ -34,7 +38,7 @@ def _prebuild_fast_nmpc() -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms demo", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms demo", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "btms_hil" / "scenarios" / "demo.yaml"))
     ap.add_argument("--out", default=str(ROOT / "runs" / "demo"))
     ap.add_argument("--in-process", action="store_true", help="skip CAN: both nodes on python-can's virtual bus")
@@ -77,8 +81,45 @@ def main(argv=None) -> int:
         rc = _run(hil + ["--in-process", "--force"])
     report = out / "summary.txt"
     if rc == 0 and report.exists():   # the report's table was printed above by btms_hil.hil
-        print(f"\ndemo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png)")
+        compare_with_thermostat(Path(args.scenario), out)
+        print(f"\ndemo: full report in {out / 'report.md'} (plots: mil_vs_hil.png, timing.png, "
+              f"demo_comparison.png)")
     return rc
+
+
+def compare_with_thermostat(scenario: Path, out: Path) -> str:
+    """The thermostat (Prius rule, the same fan) on the same scenario in MIL, beside the NMPC's
+    HIL and MIL runs: one table (demo_summary.txt) and one plot (demo_comparison.png)."""
+    import json
+    import math
+
+    from .mil import run_mil
+    from .results import plot_runs, summary_table
+    from .scenario import load_scenario
+
+    scn = load_scenario(scenario)
+    score = {k: v for k, v in scn.controller.items() if k in ("lam", "gam", "temp_ref_c", "v_max_mps")}
+    thermo = scn.replace(name=f"{scn.name}_thermostat", controller={"type": "rule_based", **score})
+    res = run_mil(thermo, out / "thermostat_mil", progress=False, label="MIL thermostat")
+    report = json.loads((out / "hil.json").read_text())
+    nan = (lambda d: {k: (math.nan if v is None else v) for k, v in d.items()})
+    rows = [dict(nan(report["hil"]), label=f"HIL {scn.controller_spec.type}"),
+            dict(nan(report["mil"]), label=f"MIL {scn.controller_spec.type}"), dict(res.summary)]
+    table = summary_table(rows)
+    (out / "demo_summary.txt").write_text(table + "\n")
+    from .hil import read_csv
+    from .results import RunRecord
+
+    mil_nmpc = RunRecord(f"MIL {scn.controller_spec.type}", temp_limit_c=res.record.temp_limit_c,
+                         temp_ref_c=res.record.temp_ref_c, meta={"reference_c": None})
+    cols = read_csv(out / "mil" / "timeseries.csv")
+    for i in range(cols["time_s"].size):
+        mil_nmpc.append(**{k: float(cols[k][i]) for k in ("time_s", "module_temp_c", "inlet_temp_c", "current_a",
+                                                           "speed_mps", "fan_velocity_mps", "tempering_power_w")})
+    plot_runs([mil_nmpc, res.record], out / "demo_comparison.png",
+              title=f"{scn.name}: NMPC with trip preview vs the thermostat (same plant, same fan)")
+    print(f"\ndemo: the NMPC beside the thermostat ({thermo.name}, MIL)\n{table}", flush=True)
+    return table
 
 
 if __name__ == "__main__":
