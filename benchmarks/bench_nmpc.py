@@ -14,7 +14,8 @@ converged solver must produce the same trajectory):
 Scenarios: UDDS and 4xUS06 cell currents (plant_sim's Prius PHV powertrain), V_max 24 and
 50 m/s, lambda 10, gamma 0.001,
 start at 30 degC; with these currents the fan is saturated nearly all the time, so
-udds_v24_g1 (gamma 1, a thesis Table 5.1 row) adds the case where it modulates.  Per cell (scenario, N_p) every solver runs the same window of samples;
+udds_v24_g1 (gamma 1, a thesis Table 5.1 row) adds the case where it modulates.  Per cell
+(scenario, N_p) every solver runs the same window of samples;
 the table gives the per-step turnaround (each controller's own Command.turnaround_s: the
 solver call for CasADi, the whole step for ours; make_step wall time for do-mpc) over the
 active samples, the window's closed-loop cost, and ratios to our converged solver.
@@ -243,8 +244,9 @@ def stats(turn):
 
 def host_info() -> dict:
     """What the numbers were measured on (the machine is shared: the load goes with them)."""
-    import casadi
     from importlib.metadata import version
+
+    import casadi
     try:
         commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True, timeout=10, check=True).stdout.strip()

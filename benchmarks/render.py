@@ -275,7 +275,8 @@ def block_headline(d, hil) -> str:
     text = (f"Headline numbers of the full benchmark (`benchmarks/results.json`, {d['started']}; the "
             f"{d['host']['cpus']}-CPU host is shared, load average {_load(d['load_start'])} at the start and "
             f"{_load(d['load_end'])} at the end, so wall times include other processes; N_p = {nmax}, UDDS with "
-            f"w2 = 1, same problem and equal cost for every solver), wall-clock median / p99 per step: the converged fast "
+            f"w2 = 1, same problem and equal cost for every solver), wall-clock median / p99 per step: "
+            f"the converged fast "
             f"solver {mp('fast')}, RTI {mp('rti')}, CasADi IPOPT multiple shooting {mp('ipopt-ms')}, single "
             f"shooting {mp('ipopt-ss')}, do-mpc {mp('do-mpc')}")
     if us:

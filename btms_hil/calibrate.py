@@ -55,8 +55,14 @@ from plant_sim.config import PlantConfig
 from plant_sim.parameter_sets import PlantParameterSet, parameter_set_path
 from plant_sim.thermal import ModuleThermalParams
 
-from .identify import (DEFAULT_RUNS, DEFAULT_V_RANGE, RATE_GRID_MPS, identify_thesis_procedure, model_cooling_rate,
-                       plant_cooling_rate)
+from .identify import (
+    DEFAULT_RUNS,
+    DEFAULT_V_RANGE,
+    RATE_GRID_MPS,
+    identify_thesis_procedure,
+    model_cooling_rate,
+    plant_cooling_rate,
+)
 
 THESIS = ControlModelParams()                       # eq. 3.21, m = 0.6
 NUSSELT_FACTOR_TWO_ROWS = 0.76                      # Incropera Table 7.6, staggered, N_L = 2

@@ -102,7 +102,10 @@ def compare_with_thermostat(scenario: Path, out: Path) -> str:
     thermo = scn.replace(name=f"{scn.name}_thermostat", controller={"type": "rule_based", **score})
     res = run_mil(thermo, out / "thermostat_mil", progress=False, label="MIL thermostat")
     report = json.loads((out / "hil.json").read_text())
-    nan = (lambda d: {k: (math.nan if v is None else v) for k, v in d.items()})
+
+    def nan(d: dict) -> dict:              # hil.json is strict JSON: null stands for NaN
+        return {k: (math.nan if v is None else v) for k, v in d.items()}
+
     rows = [dict(nan(report["hil"]), label=f"HIL {scn.controller_spec.type}"),
             dict(nan(report["mil"]), label=f"MIL {scn.controller_spec.type}"), dict(res.summary)]
     table = summary_table(rows)

@@ -224,7 +224,8 @@ def findings(runs: dict) -> list[dict]:
         ", ".join(f"N {k}: on {r['first_fan_on_s']:.0f} s, peak {r['peak_temp_c']:.1f}"
                   for k, r in zip((10, 50, 200, 400), hs)),
         "N_p 10 (the shortest horizon)",
-        mono and hs[-1]["first_fan_on_s"] < hs[0]["first_fan_on_s"] and hs[-1]["peak_temp_c"] < hs[0]["peak_temp_c"] - 0.2,
+        mono and hs[-1]["first_fan_on_s"] < hs[0]["first_fan_on_s"]
+        and hs[-1]["peak_temp_c"] < hs[0]["peak_temp_c"] - 0.2,
         True, "the baseline is the shortest horizon; 'lower' needs > 0.2 K")
     ut, un = R["udds_rule_mil"], R["udds_nmpc"]
     add("udds_thermostat_switches_on", "5.10", "UDDS from 25 degC: the thermostat switches on",
@@ -302,7 +303,8 @@ def _md_sensitivity(rows: list[dict], parameters: str) -> str:
     def cell(r):
         return (f">= {STOP_C:g} (stopped)" if r["stopped_at_95c"] else f"{r['peak_temp_c']:.1f}") + \
             f" / {r['time_above_limit_s']:.0f} s"
-    lines = [f"| Calgary-Vancouver (`{parameters}`): peak degC / time above 40 | no fan | thermostat | always on 24 m/s |",
+    lines = [f"| Calgary-Vancouver (`{parameters}`): peak degC / time above 40 | no fan | thermostat "
+             f"| always on 24 m/s |",
              "|---|---|---|---|"]
     lines += [f"| {r['case']} | {cell(r['off'])} | {cell(r['thermostat'])} | {cell(r['always'])} |" for r in rows]
     return "\n".join(lines)

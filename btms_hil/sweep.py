@@ -102,8 +102,8 @@ def format_table(results) -> str:
                       f"{r['thesis_turnaround_s']:.5f}", str(r["horizon_s"]), f"{r['w1']:g}", f"{r['w2']:g}",
                       f"{r['v_max_mps']:g}", f"{r['peak_temp_c']:.2f}", f"{r['time_above_40_s']:.0f}",
                       f"{r['fan_effort_m2ps']:.4g}"))
-    w = [max(len(l[i]) for l in lines) for i in range(len(head))]
-    out = ["  ".join(c.ljust(w[i]) for i, c in enumerate(l)) for l in lines]
+    w = [max(len(row[i]) for row in lines) for i in range(len(head))]
+    out = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)) for row in lines]
     out.insert(1, "  ".join("-" * x for x in w))
     return "\n".join(out)
 

@@ -2,11 +2,12 @@
 
 Both processes open their bus through :func:`open_bus`, so moving the ECU from
 ``vcan0`` to a real ``can0`` or a USB adapter is a change of ``interface`` and
-``channel`` in the scenario's ``rig:`` section (btms_schema.scenario.RigConfig), not of code (python-can's ``can.Bus(interface=...,
-channel=...)`` habit).  A node opens its bus with ``open_bus(cfg, node="ECU")``: it then
-receives only the IDs the DBC addresses to it (kernel filters on SocketCAN), through an
-enlarged socket buffer, and :func:`rx_stats` says how many frames the kernel dropped.  A missing SocketCAN device is reported in one line that
-says how to create it; callers exit with status 2.
+``channel`` in the scenario's ``rig:`` section (btms_schema.scenario.RigConfig), not of code
+(python-can's ``can.Bus(interface=..., channel=...)`` habit).  A node opens its bus with
+``open_bus(cfg, node="ECU")``: it then receives only the IDs the DBC addresses to it (kernel
+filters on SocketCAN), through an enlarged socket buffer, and :func:`rx_stats` says how many
+frames the kernel dropped.  A missing SocketCAN device is reported in one line that says how to
+create it; callers exit with status 2.
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def can_filters_for(node: str, db=None) -> list[dict]:
     in the DBC (``can_mask`` 0x7FF, ``extended`` False: 29-bit frames never match).  On
     socketcan python-can installs them in the kernel (CAN_RAW_FILTER), so foreign frames
     never reach the socket's receive queue; other interfaces filter in software in recv()."""
-    from dbc.codec import _specs_for          # the one place that reads the DBC
+    from dbc.codec import _specs_for  # the one place that reads the DBC
     _db, specs = _specs_for(db)
     ids = sorted(s.message.frame_id for s in specs.values() if node in s.message.receivers)
     if not ids:

@@ -65,7 +65,8 @@ class ControlModelParams:
 
         rules = (("a1", self.a1 > 0, "> 0 (Joule heating)"), ("a2", self.a2 > 0, "> 0 (forced convection)"),
                  ("a3", self.a3 <= 0, "<= 0 (outlet below module temperature)"),
-                 ("m", 0 < self.m <= 2, "(0, 2] (Reynolds exponent)"), ("n_cells", 1 <= self.n_cells <= 1000, "1..1000"))
+                 ("m", 0 < self.m <= 2, "(0, 2] (Reynolds exponent)"),
+                 ("n_cells", 1 <= self.n_cells <= 1000, "1..1000"))
         for key, ok, allowed in rules:
             value = getattr(self, key)
             if not (np.isfinite(value) and ok):

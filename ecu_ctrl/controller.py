@@ -78,7 +78,7 @@ class Controller(abc.ABC):
     preview_samples: int = 0
     preview_provider = None
 
-    def reset(self) -> None:  # pragma: no cover - stateless controllers
+    def reset(self) -> None:  # noqa: B027 - a no-op default: stateless controllers need none
         """Forget internal state (warm start, integrator, hysteresis)."""
 
     @abc.abstractmethod

@@ -34,9 +34,9 @@ import numpy as np
 from btms_schema import ConfigError, check_fields, spec
 
 from .controller import Command, Controller, Measurement, Preview, SolverStatus
-from .nmpc_config import MAX_SAMPLE_S, check_control_horizon, check_temp_box, control_samples
 from .ev_model import EvModelParams, casadi_step, current_a, step_euler
 from .nmpc import map_status, solver_options
+from .nmpc_config import MAX_SAMPLE_S, check_control_horizon, check_temp_box, control_samples
 from .pid import ANTI_WINDUP, PidCore, simc_pi_integrating
 
 

@@ -257,13 +257,13 @@ def _stderr(r: np.ndarray, jac_ratio: np.ndarray, scale: np.ndarray) -> np.ndarr
 
 
 def profile_interval(rec: Recording, p0: ControlModelParams, name: str, others: list[str],
-                     grid_ratios: np.ndarray = np.logspace(-3, 3, 13)) -> tuple[float, float]:
+                     grid_ratios: np.ndarray | None = None) -> tuple[float, float]:
     """95 % profile-likelihood interval of ``name`` over ``initial x grid_ratios`` (the other
     free parameters re-fitted at each point): the values whose SSE stays below
     SSE_min (1 + 3.84/(n - p)).  An interval that reaches the grid's small end is open
     towards 0 (returned as 0.0), one that reaches its large end is unbounded (+-inf)."""
     v0 = getattr(p0, name)
-    grid = np.sort(np.asarray(grid_ratios, dtype=float))
+    grid = np.sort(np.asarray(np.logspace(-3, 3, 13) if grid_ratios is None else grid_ratios, dtype=float))
     sses = []
     for g in grid:
         _, _, r, *_ = _least_squares(rec, replace(p0, **{name: float(v0 * g)}), others)

@@ -76,7 +76,8 @@ class NmpcConfig(PhevScore):
                             doc="V_max (existing Prius fan, thesis section 3.1.4)")
     max_iter: int = spec(100, range=(1, 100000), doc="solver iteration limit per sample")
     tol: float = spec(1e-8, range=(0.0, 1.0), open_range=(True, True), doc="solver tolerance")
-    shooting: str = spec("single", choices=("single", "multiple"), doc="CasADi: single | multiple (full discretisation)")
+    shooting: str = spec("single", choices=("single", "multiple"),
+                         doc="CasADi: single | multiple (full discretisation)")
     solver: str = spec("ipopt", choices=("ipopt", "sqp", "fast", "rti", "cgmres"))
 
     @property

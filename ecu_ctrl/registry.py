@@ -255,7 +255,7 @@ def _nmpc_core(s) -> NmpcConfig:
 def _nmpc(s: NmpcControllerConfig, phev, ev, trip):
     cfg = _nmpc_core(s)
     if cfg.solver in FAST_SOLVERS:
-        from .fast_nmpc import FastNmpc     # the other backend; imported only when asked for
+        from .fast_nmpc import FastNmpc  # the other backend; imported only when asked for
 
         extra = {k: getattr(s, k) for k in ("backend", "gmres_kmax", "dummy_weight", "zeta")
                  if getattr(s, k) is not None}

@@ -30,8 +30,16 @@ import numpy as np
 
 from .drive_cycles import DriveCycle
 from .electrical import ADVISOR_SAFT_LI7, OutOfMapError, PowerLimitError
-from .params import (RAV4_EV_BATTERY, RAV4_EV_EFFICIENCY, RAV4_EV_THERMAL, RAV4_EV_VEHICLE,
-                     DrivetrainEfficiency, EvBatteryParams, EvThermalParams, VehicleParams)
+from .params import (
+    RAV4_EV_BATTERY,
+    RAV4_EV_EFFICIENCY,
+    RAV4_EV_THERMAL,
+    RAV4_EV_VEHICLE,
+    DrivetrainEfficiency,
+    EvBatteryParams,
+    EvThermalParams,
+    VehicleParams,
+)
 from .vehicle import battery_power_from_wheel_w, clip_battery_power_w, cycle_wheel_power_w
 
 MODES = ("heating", "cooling")

@@ -88,8 +88,8 @@ class BtmsPlant(Fmi2Slave):
 
     # -- model description: units, and the outputs as InitialUnknowns (pythonfmu lists only
     #    ModelStructure/Outputs; FMI 2.0 requires calculated outputs among the InitialUnknowns)
-    def to_xml(self, model_options=dict()) -> Element:
-        root = super().to_xml(model_options)
+    def to_xml(self, model_options=None) -> Element:
+        root = super().to_xml({} if model_options is None else model_options)
         used = sorted(set(self._units.values()))
         unit_defs = Element("UnitDefinitions")
         for name in used:

@@ -48,8 +48,16 @@ import numpy as np
 
 from .drive_cycles import DriveCycle
 from .electrical import CellElectricalModel, PackElectricalModel
-from .params import (PRIUS_PHV_EFFICIENCY, PRIUS_PHV_PACK, PRIUS_PHV_STRATEGY, PRIUS_PHV_VEHICLE,
-                     BatteryPackParams, DrivetrainEfficiency, PhevStrategyParams, VehicleParams)
+from .params import (
+    PRIUS_PHV_EFFICIENCY,
+    PRIUS_PHV_PACK,
+    PRIUS_PHV_STRATEGY,
+    PRIUS_PHV_VEHICLE,
+    BatteryPackParams,
+    DrivetrainEfficiency,
+    PhevStrategyParams,
+    VehicleParams,
+)
 
 MODE_KEY_OFF, MODE_CD, MODE_CS = -1, 0, 1
 ENERGY_MANAGEMENT = ("cd_then_cs", "charge_depleting", "charge_sustaining")

@@ -47,7 +47,8 @@ def test_committed_json_exists_and_is_a_full_run():
     assert RESULTS["load_start"] and RESULTS["load_end"] and RESULTS["host"]["cpus"]
 
 
-@pytest.mark.parametrize("readme", [render.BENCH_README, render.MAIN_README], ids=lambda p: p.relative_to(ROOT).as_posix())
+@pytest.mark.parametrize("readme", [render.BENCH_README, render.MAIN_README],
+                         ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_committed_readme_is_what_the_committed_json_renders(readme):
     expected = render.rendered(RESULTS, HIL)[readme]
     assert readme.read_text() == expected, (

@@ -10,14 +10,14 @@ import math
 import numpy as np
 import pytest
 
+from btms_schema import ConfigError
 from ecu_ctrl.control_model import ControlModelParams, step_euler
 from ecu_ctrl.controller import Measurement, Preview, SolverStatus
-from btms_schema import ConfigError
-from ecu_ctrl.preview import PerfectPreview
-from ecu_ctrl.registry import REGISTRY, build_controller, parse_controller_mapping
 from ecu_ctrl.nmpc import Nmpc
 from ecu_ctrl.nmpc_config import NmpcConfig
 from ecu_ctrl.pid import PidController, linearise_phev, simc_pi_first_order
+from ecu_ctrl.preview import PerfectPreview
+from ecu_ctrl.registry import REGISTRY, build_controller, parse_controller_mapping
 from ecu_ctrl.rule_based import AlwaysOnController, RuleBasedController
 
 P = ControlModelParams()

@@ -11,8 +11,8 @@ pytest.importorskip("dask.distributed")
 pq = pytest.importorskip("pyarrow.parquet")
 
 from btms_hil.campaign import load_campaign, read_results, run_campaign, write_results  # noqa: E402
-from btms_hil.mil import run_mil                                                          # noqa: E402
-from btms_hil.scenario import load_scenario                                               # noqa: E402
+from btms_hil.mil import run_mil  # noqa: E402
+from btms_hil.scenario import load_scenario  # noqa: E402
 
 # warm start just below the rule-based fan's 35 degC on-point, so v_max changes the outcome
 CAMPAIGN = """\
@@ -74,8 +74,10 @@ def test_resume_skips_the_rows_already_in_the_table(campaign_run):
 
 @pytest.mark.parametrize("matrix, line", [
     ("{cycle: [udds], controller.v_maxx_mps: [24]}",
-     r"^btms: c\.yaml: matrix\.controller\.v_maxx_mps: 24: controller\.v_maxx_mps: unknown key \(did you mean 'v_max_mps'\?\)"),
-    ("{plant.initial_soc: [0.5, 0.99]}", r"^btms: c\.yaml: matrix\.plant\.initial_soc: 0\.99: .*allowed: 0\.2 \.\. 0\.9"),
+     r"^btms: c\.yaml: matrix\.controller\.v_maxx_mps: 24: controller\.v_maxx_mps: "
+     r"unknown key \(did you mean 'v_max_mps'\?\)"),
+    ("{plant.initial_soc: [0.5, 0.99]}",
+     r"^btms: c\.yaml: matrix\.plant\.initial_soc: 0\.99: .*allowed: 0\.2 \.\. 0\.9"),
     ("{cycle: [udds, nocycle]}", r"^btms: c\.yaml: matrix\.cycle: 'nocycle': cycle: unknown drive cycle"),
 ])
 def test_a_bad_matrix_key_is_one_line_and_exit_2_before_anything_runs(tmp_path, matrix, line):

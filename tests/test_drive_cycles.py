@@ -5,8 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from plant_sim.drive_cycles import (CYCLE_DIR, ROUTE_PROFILE_CSV, DriveCycle, DriveCycleError,
-                                    load_route_profile, concentrated_profile)
+from plant_sim.drive_cycles import (
+    CYCLE_DIR,
+    ROUTE_PROFILE_CSV,
+    DriveCycle,
+    DriveCycleError,
+    concentrated_profile,
+    load_route_profile,
+)
 
 MILE_M = 1609.344
 

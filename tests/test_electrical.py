@@ -5,8 +5,15 @@ import timeit
 import numpy as np
 import pytest
 
-from plant_sim.electrical import (ADVISOR_SAFT_LI7, PRIUS_PHV_CELL_MAPS, CellElectricalModel, OutOfMapError,
-                                  PackElectricalModel, PowerLimitError, current_from_power)
+from plant_sim.electrical import (
+    ADVISOR_SAFT_LI7,
+    PRIUS_PHV_CELL_MAPS,
+    CellElectricalModel,
+    OutOfMapError,
+    PackElectricalModel,
+    PowerLimitError,
+    current_from_power,
+)
 from plant_sim.params import PRIUS_PHV_PACK
 
 CELL = CellElectricalModel()

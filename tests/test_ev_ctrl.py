@@ -14,8 +14,14 @@ import numpy as np
 import pytest
 
 from ecu_ctrl.controller import Measurement, Preview, SolverStatus
-from ecu_ctrl.ev_controllers import (EvNmpc, EvNmpcConfig, EvPidController, EvRuleBasedController,
-                                     ev_closed_loop_cost, ev_dynamic_programming)
+from ecu_ctrl.ev_controllers import (
+    EvNmpc,
+    EvNmpcConfig,
+    EvPidController,
+    EvRuleBasedController,
+    ev_closed_loop_cost,
+    ev_dynamic_programming,
+)
 from ecu_ctrl.ev_model import EvModelParams, casadi_step, current_a, ocv_v, simulate, step_euler
 from ecu_ctrl.preview import PerfectPreview
 

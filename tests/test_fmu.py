@@ -14,15 +14,15 @@ import pytest
 fmpy = pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 
-from fmpy import simulate_fmu                          # noqa: E402
-from fmpy.validation import validate_fmu               # noqa: E402
+from fmpy import simulate_fmu  # noqa: E402
+from fmpy.validation import validate_fmu  # noqa: E402
 
-from btms_hil.export_fmu import export_fmu             # noqa: E402
-from btms_hil.mil import run_mil                       # noqa: E402
-from btms_hil.scenario import load_scenario            # noqa: E402
-from btms_schema import ConfigError, from_mapping      # noqa: E402
-from plant_sim.config import PlantConfig               # noqa: E402
-from plant_sim.plant import build_plant                # noqa: E402
+from btms_hil.export_fmu import export_fmu  # noqa: E402
+from btms_hil.mil import run_mil  # noqa: E402
+from btms_hil.scenario import load_scenario  # noqa: E402
+from btms_schema import ConfigError, from_mapping  # noqa: E402
+from plant_sim.config import PlantConfig  # noqa: E402
+from plant_sim.plant import build_plant  # noqa: E402
 
 H = 0.1          # the MIL plant step (s)
 DURATION = 300.0

@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 
 from ecu_ctrl.control_model import ControlModelParams, step_euler
-from ecu_ctrl.identification import (COLUMNS, Recording, fit_control_model, fit_from_csv, load_recording,
-                                     relative_error_pct, simulate, validation_error_pct)
+from ecu_ctrl.identification import (
+    COLUMNS,
+    Recording,
+    fit_control_model,
+    fit_from_csv,
+    load_recording,
+    relative_error_pct,
+    simulate,
+    validation_error_pct,
+)
 
 TRUE = ControlModelParams(a1=5.2e-6, a2=1.9e-4, a3=-6.1e-3, m=0.62)
 

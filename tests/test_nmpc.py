@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from btms_schema import ConfigError
-
 from ecu_ctrl.control_model import ControlModelParams, step_euler
 from ecu_ctrl.controller import Measurement, Preview, SolverStatus
 from ecu_ctrl.cost import closed_loop_cost, stage_cost

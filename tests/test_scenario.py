@@ -58,5 +58,5 @@ def test_cli_reports_bad_scenario_in_one_line_exit_2(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
-    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "plant.cabin_temp_c" in lines[0] and "out of range" in lines[0]

@@ -12,10 +12,9 @@ import pytest
 
 pytest.importorskip("cryptography")
 
-from btms_schema.errors import ConfigError                      # noqa: E402
-from dbc import MessageMonitor, Packer                           # noqa: E402
-from dbc.secoc import (MAC_BITS, SecOcKey, SecOcSigner, SecOcVerifier, cmac_aes128,  # noqa: E402
-                       main)
+from btms_schema.errors import ConfigError  # noqa: E402
+from dbc import MessageMonitor, Packer  # noqa: E402
+from dbc.secoc import MAC_BITS, SecOcKey, SecOcSigner, SecOcVerifier, cmac_aes128, main  # noqa: E402
 
 RFC4493_KEY = bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c")
 

@@ -7,11 +7,26 @@ import pytest
 
 from plant_sim.drive_cycles import DriveCycle
 from plant_sim.electrical import CellElectricalModel
-from plant_sim.params import (PRIUS_PHV_EFFICIENCY, PRIUS_PHV_PACK, PRIUS_PHV_STRATEGY, PRIUS_PHV_VEHICLE,
-                              BatteryPackParams, DrivetrainEfficiency, PhevStrategyParams, VehicleParams,
-                              parameter_table)
-from plant_sim.vehicle import (MODE_CD, MODE_CS, MODE_KEY_OFF, Powertrain, battery_power_from_wheel_w,
-                               tractive_force_n, wheel_power_w)
+from plant_sim.params import (
+    PRIUS_PHV_EFFICIENCY,
+    PRIUS_PHV_PACK,
+    PRIUS_PHV_STRATEGY,
+    PRIUS_PHV_VEHICLE,
+    BatteryPackParams,
+    DrivetrainEfficiency,
+    PhevStrategyParams,
+    VehicleParams,
+    parameter_table,
+)
+from plant_sim.vehicle import (
+    MODE_CD,
+    MODE_CS,
+    MODE_KEY_OFF,
+    Powertrain,
+    battery_power_from_wheel_w,
+    tractive_force_n,
+    wheel_power_w,
+)
 
 VEH = PRIUS_PHV_VEHICLE
 PT = Powertrain()
@@ -70,7 +85,8 @@ def _check_bookkeeping(pr, eff=PRIUS_PHV_EFFICIENCY, pack=PRIUS_PHV_PACK):
     assert np.all(pr.power_w[~on] == 0) and np.all(pr.current_a[~on] == 0)
 
 
-def _check_electrics(pr, temp_c, cell=CellElectricalModel()):
+def _check_electrics(pr, temp_c, cell=None):
+    cell = cell or CellElectricalModel()
     # independent check of every sample: U*I = P per cell and SOC by coulomb counting
     n = PRIUS_PHV_PACK.n_cells
     u = cell.ocv_v(pr.soc, np.full(pr.soc.size, temp_c))
@@ -227,7 +243,7 @@ def test_parameters_are_public_values_with_sources():
         PRIUS_PHV_PACK.energy_kwh, rel=0.02)
     rows = parameter_table()
     assert len(rows) > 30
-    for group, name, value, tag, source in rows:
+    for _group, name, _value, tag, source in rows:
         assert tag and source, name
     with pytest.raises(dataclasses.FrozenInstanceError):
         PRIUS_PHV_VEHICLE.mass_kg = 1.0  # type: ignore[misc]
