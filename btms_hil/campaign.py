@@ -6,8 +6,8 @@
       controller.v_max_mps: [24, 50]
     set: {duration_s: 600}           # optional: dotted keys applied to every run
 
-Every expanded scenario is validated (the scenario schema and the controller
-factory) before anything runs or is written; a bad key or value is one line
+Every expanded scenario is validated (the one scenario schema, every section by its
+owner) before anything runs or is written; a bad key or value is one line
 ``FILE: matrix.KEY: problem`` and exit status 2.  The runs go to Dask distributed:
 a LocalCluster with one single-threaded worker process per core by default
 (``--workers N``), or an existing cluster (``--scheduler ADDRESS``; see
