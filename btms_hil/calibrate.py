@@ -40,7 +40,6 @@ The result is written with its provenance to ``plant_sim/data/parameters/thesis.
 """
 from __future__ import annotations
 
-import argparse
 import datetime as _dt
 import subprocess
 import sys
@@ -50,6 +49,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from dbc.node_runtime import ArgumentParser
 from ecu_ctrl.control_model import ControlModelParams
 from plant_sim.config import PlantConfig
 from plant_sim.parameter_sets import PlantParameterSet, parameter_set_path
@@ -204,7 +204,7 @@ def readme_block(pset: PlantParameterSet | None = None) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms calibrate", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms calibrate", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(parameter_set_path("thesis")),
                     help="YAML to write (default: the packaged thesis set)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the fan excitation")

@@ -19,7 +19,6 @@ MIL folder is ``DIR/runs/<hash>/``.
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import hashlib
 import itertools
@@ -33,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from btms_schema import ConfigError, load_yaml
+from dbc.node_runtime import ArgumentParser
 
 from .progress import Progress
 from .scenario import PACKAGED_DIR, Scenario, validate
@@ -322,7 +322,7 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms campaign", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms campaign", description=__doc__.splitlines()[0])
     ap.add_argument("campaign", help="campaign YAML (base + matrix)")
     ap.add_argument("--out", help="campaign folder (default runs/campaign_<name>; reruns resume there)")
     ap.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://HOST:8786)")

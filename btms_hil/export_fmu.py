@@ -11,7 +11,6 @@ After building, the FMU is checked with FMPy's validator; a finding is an error
 """
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import sys
@@ -20,6 +19,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from btms_schema import ConfigError
+from dbc.node_runtime import ArgumentParser
 
 from .scenario import Scenario, load_scenario
 
@@ -72,7 +72,7 @@ def export_fmu(scn: Scenario, out: str | Path) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms export-fmu", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms export-fmu", description=__doc__.splitlines()[0])
     ap.add_argument("scenario", help="scenario YAML file or packaged name")
     ap.add_argument("out", help="FMU file to write (.fmu)")
     args = ap.parse_args(argv)

@@ -6,15 +6,15 @@ readable by asammdf's GUI, CANape, MDA, etc.  Needs asammdf (``btms-hil[mdf]``).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from dbc.buslog import export_mdf, find_bus_log
+from dbc.node_runtime import ArgumentParser
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms export-mdf", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms export-mdf", description=__doc__.splitlines()[0])
     ap.add_argument("run", help="run folder or bus log (.log .asc .blf .trc .mf4)")
     ap.add_argument("--out", help="MF4 file to write (default: RUN/bus_signals.mf4, or LOG_signals.mf4)")
     ap.add_argument("--dbc", help="DBC to decode with (default: the rig's dbc/btms.dbc)")

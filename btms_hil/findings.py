@@ -19,7 +19,6 @@ that hot is in thermal-runaway territory) and reported as ">= 95".
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -28,6 +27,8 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from dbc.node_runtime import ArgumentParser
 
 LIMIT_C = 40.0
 #: "less fan effort" needs at least this relative saving (0.3 % less is the fan always on)
@@ -348,7 +349,7 @@ COMMITTED_JSON = Path(__file__).resolve().parent / "data" / "findings.json"
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms findings", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms findings", description=__doc__.splitlines()[0])
     ap.add_argument("--parameters", nargs="+", default=["thesis"], choices=("thesis", "public"),
                     help="parameter set(s) to run (default thesis)")
     ap.add_argument("--out", default="runs/findings", help="folder for findings.json and findings.md")

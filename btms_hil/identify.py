@@ -22,7 +22,6 @@ inlet_temp_c, module_temp_c - so the control model can be fitted to a plant that
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from btms_schema import ConfigError
+from dbc.node_runtime import ArgumentParser
 from plant_sim.config import PlantConfig
 from plant_sim.drive_cycles import DriveCycle
 from plant_sim.plant import PhevPlant
@@ -355,7 +355,7 @@ def run_from_recording(src: Path, out_dir: Path, fit_m: bool = False, verbose: b
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="btms identify", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="btms identify", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/identification", help="output folder")
     ap.add_argument("--parameters", default="public", choices=("public", "thesis"),
                     help="plant parameter set to identify against (default public)")

@@ -24,6 +24,8 @@ import shutil
 import subprocess
 import sys
 
+from dbc.node_runtime import ArgumentParser
+
 #: commands run inside the new namespace before the payload (as its namespace root)
 SETUP = (("ip", "link", "set", "lo", "up"),
          ("ip", "link", "set", "lo", "multicast", "on"),
@@ -79,7 +81,7 @@ def _inside(command: list[str]) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m btms_hil.netns", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m btms_hil.netns", description=__doc__.splitlines()[0])
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--group-for", metavar="RUN_ID", help="print the multicast group and port of a run")
     ap.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ...")
