@@ -80,7 +80,9 @@ def test_yaml_12_numbers_and_packaged_resources_resolve_from_anywhere(tmp_path):
 
     copy = tmp_path / "mine.yaml"
     copy.write_text((ROOT / "btms_hil" / "scenarios" / "udds_warm_nmpc.yaml").read_text())
-    assert load_scenario(copy).control_model_params == ControlModelParams.load(CONTROL_MODEL_DIR / "control_model.yaml")
+    scn = load_scenario(copy)
+    assert scn.control_model in ("control_model", "control_model_thesis")      # a packaged name, not a path
+    assert scn.control_model_params == ControlModelParams.load(CONTROL_MODEL_DIR / f"{scn.control_model}.yaml")
     p = tmp_path / "num.yaml"
     p.write_text(GOOD.replace("duration_s: 5", "duration_s: 5e0").replace("initial_temp_c: 30", "initial_temp_c: 3e1"))
     s = load_scenario(p)
