@@ -81,31 +81,87 @@ def set_realtime_priority(priority: int) -> None:
 
 
 class CsvRows:
-    """CSV rows, flushed at least every ``FLUSH_S`` wall seconds and on close (SIGINT/SIGTERM
-    close it): a stopped run keeps every row, a killed one all but the last second.  Not every
-    row: on a slow file system (the VM's shared folder) a flush per row costs the loop its
-    deadlines."""
+    """CSV rows that survive a kill: each row goes to the kernel with one ``os.write`` on an
+    unbuffered descriptor as it is recorded (no user-space buffer a kill -9 could lose; the page
+    cache keeps it even though nothing is fsync'd).  A row is ~150 bytes, 10 per plant second:
+    the cost is one syscall per row (``python -m dbc.node_runtime --bench-rows`` measures it).
+    ``flush_s`` > 0 buffers rows for that many wall seconds instead (a slow file system)."""
 
-    FLUSH_S = 1.0
+    FLUSH_S = 0.0
 
-    def __init__(self, path: Path, columns):
+    def __init__(self, path: Path, columns, flush_s: float | None = None):
+        import io
+
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = path.open("w", newline="")
-        self._w = csv.DictWriter(self._fh, fieldnames=list(columns), extrasaction="ignore")
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._buf = io.StringIO()
+        self._w = csv.DictWriter(self._buf, fieldnames=list(columns), extrasaction="ignore")
+        self._flush_s = self.FLUSH_S if flush_s is None else float(flush_s)
         self._w.writeheader()
-        self._fh.flush()
+        self._flush()
         self._flushed = time.monotonic()
+
+    def _flush(self) -> None:
+        data = self._buf.getvalue().encode()
+        self._buf.seek(0)
+        self._buf.truncate()
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
 
     def write(self, row: dict) -> None:
         self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
                           for k, v in row.items()})
+        if self._flush_s <= 0:
+            self._flush()
+            return
         now = time.monotonic()
-        if now - self._flushed >= self.FLUSH_S:
-            self._fh.flush()
+        if now - self._flushed >= self._flush_s:
+            self._flush()
             self._flushed = now
 
     def close(self) -> None:
-        self._fh.close()
+        if self._fd >= 0:
+            self._flush()
+            os.close(self._fd)
+            self._fd = -1
+
+
+class EventLog:
+    """A node's transitions, one line each, as they happen: E2E events of its receive path
+    (``MessageMonitor.drain_events``), degraded-mode entry/exit, timeouts, mismatches.  Every
+    line carries the bus time and the plant time; it goes to ``<node>_events.csv`` (written
+    per line like CsvRows, so a kill keeps it) and to stderr.  ``counts`` by event name."""
+
+    COLUMNS = ("bus_time_s", "plant_time_s", "source", "event", "detail")
+
+    def __init__(self, node: str, path: Path | None = None, *, echo: bool = True, keep: int = 10000):
+        self.node, self.echo, self.keep = node, echo, keep
+        self.rows: list[dict] = []
+        self.counts: dict[str, int] = {}
+        self._csv = CsvRows(path, self.COLUMNS) if path else None
+
+    def log(self, bus_time_s: float, plant_time_s: float, source: str, event: str, detail: str = "") -> None:
+        row = dict(bus_time_s=float(bus_time_s), plant_time_s=float(plant_time_s), source=source, event=event,
+                   detail=detail)
+        self.counts[event] = self.counts.get(event, 0) + 1
+        if len(self.rows) < self.keep:
+            self.rows.append(row)
+        if self._csv:
+            self._csv.write(dict(row, bus_time_s=f"{bus_time_s:.6f}"))
+        if self.echo:
+            print(f"{self.node} t={plant_time_s:.3f}s {source} {event}" + (f": {detail}" if detail else ""),
+                  file=sys.stderr, flush=True)
+
+    def drain(self, monitor, plant_time_of) -> None:
+        """Log the monitor's events; ``plant_time_of(bus_time_s)`` converts their stamps."""
+        for ev in monitor.drain_events():
+            self.log(ev.timestamp_s, plant_time_of(ev.timestamp_s), ev.message, ev.event, ev.detail)
+
+    def close(self) -> None:
+        if self._csv:
+            self._csv.close()
 
 
 def pct_ms(values, q: float) -> float:
@@ -145,3 +201,28 @@ def receive_report(monitor, bus=None) -> dict:
     return {"messages": {name: monitor.counts(name) for name in monitor.message_names},
             "totals": monitor.counts(),
             "rx": None if bus is None else rx_stats(bus).as_dict()}
+
+
+def _bench_rows(n: int = 20000) -> dict:
+    """Wall cost of one CsvRows row: written per row (the default) vs buffered (flush_s = 1)."""
+    import tempfile
+
+    row = {c: 1.2345 for c in "abcdefghijklmnopqr"}
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, flush_s in (("per_row_us", 0.0), ("buffered_us", 1.0)):
+            w = CsvRows(Path(tmp) / f"{label}.csv", row.keys(), flush_s=flush_s)
+            t0 = time.perf_counter()
+            for _ in range(n):
+                w.write(row)
+            w.close()
+            out[label] = (time.perf_counter() - t0) / n * 1e6
+    out["load_1min"] = os.getloadavg()[0]
+    return out
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--bench-rows"]:
+        import json
+
+        print(json.dumps(_bench_rows()))

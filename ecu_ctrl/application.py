@@ -18,6 +18,12 @@ Fallback policy (one rule, for every controller):
   rule-based thermostat at the same sample time produces this sample's command, ControllerMode
   FALLBACK, FallbackActive set.
 
+Degraded mode (:meth:`EcuApplication.degraded`): when a measurement the controller needs is
+missing (timed out, in a sequence conflict, never received), the controller is not run and
+the ECU still commands, conservatively: the thermostat's safe command -- the PHEV fan at the
+thermostat's 'on' velocity (v_max, full cooling, the plant's own safe fan by default), the EV
+heater off -- with ControllerMode FALLBACK.  The node sends it with MeasTimeoutActive = 1.
+
 Time is passed in (the measurement's plant time); nothing here reads a clock except to time
 the controller (turnaround, the thesis's definition: solver wall time).
 """
@@ -62,6 +68,8 @@ class EcuOutput:
     step_wall_s: float          # preview + controller + policy
     cost: float
     preview_current_a: float    # first preview sample (NaN without preview)
+    preview_outside: bool = False   # the sample's time lies outside the trip prediction (ends held)
+    degraded: str = ""          # why the controller was not run (degraded mode), "" when it was
 
 
 class EcuApplication:
@@ -79,6 +87,30 @@ class EcuApplication:
     def from_spec(cls, spec: ControllerSpec, params=None, trip=None, *, db=None) -> "EcuApplication":
         """The application of a validated controller spec (``ecu_ctrl.registry``)."""
         return cls(build_controller(spec, params, trip), build_controller(fallback_spec(spec), params), db=db)
+
+    @property
+    def safe_command(self) -> tuple[float, float]:
+        """(fan m/s, tempering W) of the degraded mode: the PHEV thermostat's 'on' velocity,
+        the EV heater off."""
+        fan = float(getattr(self.fallback, "v_on_mps", getattr(self.controller, "v_on_mps", 0.0)))
+        if getattr(self.controller, "platform", None) == "ev" or hasattr(self.fallback, "power_w"):
+            fan = 0.0
+        return min(max(fan, 0.0), self._fan_hi), 0.0
+
+    def degraded(self, time_s: float, reason: str) -> EcuOutput:
+        """The command of a sample whose required measurements are missing (see the module
+        doc): the controller is not stepped, so its state is not fed a stale measurement."""
+        fan, temper = self.safe_command
+        return EcuOutput(fan, temper, "FALLBACK", SolverStatus.INACTIVE, 0, True, False, 0.0, 0.0, math.nan,
+                         math.nan, False, reason or "degraded")
+
+    def preview_outside(self, time_s: float) -> bool:
+        """True when ``time_s`` lies outside the controller's trip prediction (its ends are held)."""
+        provider = self.controller.preview_provider
+        lo, hi = getattr(provider, "start_time_s", None), getattr(provider, "end_time_s", None)
+        if lo is None or hi is None or not int(self.controller.preview_samples or 0):
+            return False
+        return not (lo - 1e-9 <= time_s <= hi + 1e-9)
 
     def reset(self) -> None:
         self.controller.reset()
@@ -118,4 +150,5 @@ class EcuApplication:
             raise SolverError(f"{self.name}: non-finite command {used} at t = {x.time_s:g} s and no fallback")
         return EcuOutput(fan, temper, mode, cmd.status, int(cmd.iterations), fallback, bool(cmd.fallback),
                          turnaround, time.perf_counter() - w0, float(cmd.cost),
-                         float(preview.current_a[0]) if preview.current_a.size else math.nan)
+                         float(preview.current_a[0]) if preview.current_a.size else math.nan,
+                         self.preview_outside(x.time_s))

@@ -57,8 +57,8 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, load_database
 from dbc.bus import open_bus
-from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, WatchedNotifier, add_rt_priority,
-                              install_stop_handlers, pct_ms, set_realtime_priority, write_json)
+from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, EventLog, WatchedNotifier, add_rt_priority,
+                              install_stop_handlers, pct_ms, receive_report, set_realtime_priority, write_json)
 
 from .application import EcuApplication, EcuInputs
 from .controller import SolverStatus
@@ -74,7 +74,7 @@ CSV_COLUMNS = (
     "step", "plant_time_s", "meas_valid", "module_temp_c", "inlet_temp_c", "current_a", "soc",
     "preview_current_a", "fan_velocity_mps", "tempering_power_w", "mode", "status", "iterations",
     "fallback", "solver_fallback", "turnaround_s", "step_wall_s", "round_trip_s", "meas_reject_count",
-    "overruns", "cost", "wall_s",
+    "overruns", "cost", "degraded", "wall_s",
 )
 
 
@@ -122,42 +122,131 @@ class EcuStats:
     meas_rejects: dict = field(default_factory=dict)
     send_errors: int = 0
     wall_s: float = 0.0
+    degraded_steps: int = 0         # samples commanded in degraded mode (a required message missing)
+    degraded_episodes: int = 0
+    degraded_reasons: dict = field(default_factory=dict)     # reason -> samples
+    meas_timeouts: dict = field(default_factory=dict)        # message -> timeout episodes (3-cycle rule)
+    fan_mismatch_samples: int = 0   # samples whose FanVelocityApplied differed from the command sent
+    fan_mismatch_episodes: int = 0
+    preview_outside_steps: int = 0  # samples whose plant time lay outside the trip prediction
+    events: dict = field(default_factory=dict)               # event -> count (ecu_events.csv)
+    receive: dict = field(default_factory=dict)              # dbc.node_runtime.receive_report
 
 
 @dataclass(frozen=True)
 class _Trigger:
-    """The first accepted PLANT_STATUS of a controller sample, with a snapshot of the
-    period's other measurements taken when it arrived (so a late ECU still uses them)."""
+    """One controller sample, complete: its PLANT_STATUS (the plant time) and a snapshot of
+    the latest valid frame of every other required message, taken when the sample completed."""
 
     k: int
     stamp_s: float                      # bus timestamp of the PLANT_STATUS frame
     plant_time_s: float
     inputs: dict                        # message -> (values, bus timestamp) of the last valid frame
+    at_s: float = 0.0                   # bus time the sample completed (freshness is judged here)
+    states: dict = field(default_factory=dict)   # message -> MessageState name at at_s
 
 
 class _Receiver(can.Listener):
-    """Checks every plant frame (MessageMonitor) and queues a _Trigger at the first accepted
-    PLANT_STATUS of each controller sample (PlantTime crossing k * sample_s)."""
+    """The sampling rule (docs/contract.md, "The ECU's sampling rule").
 
-    def __init__(self, monitor: MessageMonitor, trigger_id: int, sample_s: float, required: tuple[str, ...]):
-        self.monitor, self.trigger_id, self.sample_s = monitor, trigger_id, sample_s
+    Sample k belongs to the first accepted PLANT_STATUS with PlantTime >= k * sample_s (the
+    plant clock).  It is taken as soon as every other required message has an accepted frame
+    received since the PREVIOUS accepted PLANT_STATUS (the frames of this plant period, whatever
+    their order): at the STATUS itself when the plant sends it last, at the completing frame when
+    it sends it first.  If the period ends (the next PLANT_STATUS) before that, the sample is taken
+    anyway with the latest frames still within their timeout -- and degraded when one is not.  So
+    no sample is lost to frame order or to one lost frame.
+
+    It also supervises the 3-cycle timeout of every required message continuously (every
+    accepted frame closes a gap longer than the timeout; the loop's ``poll`` opens one while it
+    lasts), and compares PLANT_STATUS.FanVelocityApplied with the ECU's own last command."""
+
+    def __init__(self, node: "EcuNode", trigger_id: int, sample_s: float, required: tuple[str, ...]):
+        self.node = node
+        self.monitor, self.trigger_id, self.sample_s = node.monitor, trigger_id, sample_s
         self.required = tuple(n for n in required if n != TRIGGER)
+        self.supervised = tuple(required)
         self.triggers: queue.SimpleQueue = queue.SimpleQueue()
         self._last_k: int | None = None
+        self._pending: tuple | None = None          # (k, stamp, plant_time, values, since_s)
+        self._prev_status_s = -math.inf
+        self._lock = threading.Lock()
+        self.timeout_since: dict[str, float | None] = {n: None for n in required}
+        self.timeout_episodes: dict[str, int] = {n: 0 for n in required}
+        self._last_accept: dict[str, float | None] = {n: None for n in required}
 
-    def on_message_received(self, msg: can.Message) -> None:
-        values = self.monitor.update_from_message(msg)
-        if values is None or msg.arbitration_id != self.trigger_id:
+    # -- continuous timeout supervision (3-cycle rule)
+    def _timeout_begin(self, name: str, since_s: float, how: str) -> None:
+        if self.timeout_since[name] is None:
+            self.timeout_since[name] = since_s
+            self.timeout_episodes[name] += 1
+            self.node.log_event(since_s, name, "timeout", how)
+
+    def _timeout_end(self, name: str, at_s: float) -> None:
+        since = self.timeout_since[name]
+        if since is not None:
+            self.timeout_since[name] = None
+            self.node.log_event(at_s, name, "timeout_end", f"after {at_s - since:.3f} s bus time")
+
+    def _accepted(self, name: str, stamp: float) -> None:
+        if name not in self._last_accept:
             return
+        prev = self._last_accept[name]
+        self._last_accept[name] = stamp
+        if prev is not None and self.timeout_since[name] is None and \
+                stamp - prev >= self.monitor.timeout_s(name) - 1e-9:
+            self._timeout_begin(name, prev + self.monitor.timeout_s(name), f"gap of {stamp - prev:.3f} s")
+        self._timeout_end(name, stamp)
+
+    def poll(self, now_s: float) -> None:
+        """Open a timeout episode for every required message that is not VALID now (the loop
+        calls this every few ms of wall time, not only at sample instants)."""
+        with self._lock:
+            for name in self.supervised:
+                if self.timeout_since[name] is None and self._last_accept[name] is not None and \
+                        not self.monitor.is_valid(name, now_s):
+                    since = self._last_accept[name] + self.monitor.timeout_s(name)
+                    self._timeout_begin(name, since, self.monitor.state(name, now_s).value)
+
+    # -- frames
+    def on_message_received(self, msg: can.Message) -> None:
+        res = self.monitor.check_message(msg)
+        if res.values is None:
+            return
+        with self._lock:
+            self._accepted(res.message, msg.timestamp)
+            if msg.arbitration_id == self.trigger_id:
+                self._on_status(res.values, msg.timestamp)
+            elif self._pending is not None and res.message in self.required:
+                self._try_emit(msg.timestamp, final=False)
+
+    def _on_status(self, values: dict, stamp: float) -> None:
+        self.node.check_applied(values, stamp)
+        if self._pending is not None:               # the period ended: take it with what is valid
+            self._try_emit(stamp, final=True)
         plant_time_s = float(values["PlantTime"])
         k = int(math.floor(plant_time_s / self.sample_s + 1e-6))
+        since = self._prev_status_s
+        self._prev_status_s = stamp
         if k == self._last_k:
             return
         self._last_k = k
+        self._pending = (k, stamp, plant_time_s, values, since)
+        self._try_emit(stamp, final=False)
+
+    def _try_emit(self, at_s: float, *, final: bool) -> None:
+        k, stamp, plant_time_s, values, since = self._pending
         mon = self.monitor
+        if not final:
+            for name in self.required:
+                ts = mon.last_valid_timestamp(name)
+                if ts is None or ts <= since:
+                    return                          # this period's frame of `name` not yet here
+        self._pending = None
         inputs = {name: (mon.latest(name), mon.last_valid_timestamp(name)) for name in self.required}
-        inputs[TRIGGER] = (values, msg.timestamp)
-        self.triggers.put(_Trigger(k, msg.timestamp, plant_time_s, inputs))
+        inputs[TRIGGER] = (values, stamp)
+        states = {name: mon.state(name, at_s).value for name in self.required}
+        self.triggers.put(_Trigger(k, stamp, plant_time_s, inputs, at_s, states))
 
 
 class EcuNode:
@@ -168,7 +257,8 @@ class EcuNode:
     def __init__(self, bus: can.BusABC, app: EcuApplication, *, platform: str = "phev",
                  realtime_factor: float = 1.0, timeout_cycles: float = 3.0,
                  out_dir: str | Path | None = None, clock=time.time, db=None, keep_rows: bool = True,
-                 on_ready=None, rt_priority: int = 0):
+                 on_ready=None, rt_priority: int = 0, echo_events: bool = True,
+                 fan_tolerance_mps: float = 0.1):
         self.bus, self.app = bus, app
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -177,10 +267,20 @@ class EcuNode:
         self.monitor = MessageMonitor("ECU", self.db, realtime_factor=self.rtf, timeout_cycles=timeout_cycles)
         self.packer = Packer("ECU", self.db)
         self.required = required_messages(platform)
-        self._receiver = _Receiver(self.monitor, self.db.get_message_by_name(TRIGGER).frame_id, self.sample_s,
-                                   self.required)
         self.clock = clock
         self.out_dir = Path(out_dir) if out_dir else None
+        self.events = EventLog("ecu", self.out_dir / "ecu_events.csv" if self.out_dir else None,
+                               echo=echo_events)
+        self._events_lock = threading.Lock()
+        self._t0 = clock()
+        self._last_plant = (0.0, None)           # (plant time, bus time) of the last accepted PLANT_STATUS
+        self._last_cmd = None                   # (k, fan m/s, wall time sent) of the last command
+        self._mismatch_k = None                  # sample of the last mismatch counted
+        self._mismatch_active = False
+        self._degraded_reason = ""
+        self.fan_tolerance_mps = fan_tolerance_mps
+        self._receiver = _Receiver(self, self.db.get_message_by_name(TRIGGER).frame_id, self.sample_s,
+                                   self.required)
         self.keep_rows = keep_rows
         self.rt_priority = int(rt_priority)          # 0: normal scheduling
         self.rows: list[dict] = []
@@ -212,6 +312,50 @@ class EcuNode:
                    EcuOverruns=min(st.overruns, _COUNT_MAX["EcuOverruns"]))
         self._last_status_wall = self.clock()
 
+    # -- transitions and actuator feedback
+    def plant_time_of(self, bus_time_s: float) -> float:
+        """Plant time at a bus time, from the last accepted PLANT_STATUS (the ECU's only clock of
+        the plant; NaN before the first)."""
+        pt, stamp = self._last_plant
+        return math.nan if stamp is None else pt + (bus_time_s - stamp) * self.rtf
+
+    def log_event(self, bus_time_s: float, source: str, event: str, detail: str = "") -> None:
+        with self._events_lock:
+            self.events.log(bus_time_s, self.plant_time_of(bus_time_s), source, event, detail)
+
+    def _drain(self) -> None:
+        with self._events_lock:
+            self.events.drain(self.monitor, self.plant_time_of)
+
+    def check_applied(self, status: dict, stamp: float) -> None:
+        """PLANT_STATUS.FanVelocityApplied against the ECU's last command, once the command had
+        time to arrive: in the same sample, at least half a sample after the sample instant and
+        half a sample (bus time) after it was sent.  A difference above the tolerance (the plant
+        on its safe fan, a spoofed command applied, an actuator fault) is a mismatch: logged on
+        entry and exit, counted once per sample."""
+        plant_time_s = float(status["PlantTime"])
+        self._last_plant = (plant_time_s, stamp)
+        cmd = self._last_cmd
+        if cmd is None:
+            return
+        k, fan, sent_s = cmd
+        settle = 0.5 * self.sample_s
+        if not (k * self.sample_s + settle <= plant_time_s < (k + 1) * self.sample_s) or \
+                stamp < sent_s + settle / self.rtf:
+            return
+        applied = float(status["FanVelocityApplied"])
+        bad = abs(applied - fan) > self.fan_tolerance_mps
+        if bad and self._mismatch_k != k:
+            self._mismatch_k = k
+            self.stats.fan_mismatch_samples += 1
+        if bad != self._mismatch_active:
+            self._mismatch_active = bad
+            if bad:
+                self.stats.fan_mismatch_episodes += 1
+            detail = (f"applied {applied:.2f} m/s, commanded {fan:.2f} m/s (sample {k}"
+                      f"{', plant on its safe fan' if status.get('SafeFanActive') else ''})")
+            self.log_event(stamp, "PLANT_STATUS", "fan_mismatch" if bad else "fan_mismatch_end", detail)
+
     # -- loop
     def run(self, stop_event: threading.Event | None = None) -> EcuStats:
         stop = stop_event or threading.Event()
@@ -227,6 +371,7 @@ class EcuNode:
             if writer:
                 writer.close()
             self._finish()
+            self.events.close()
         return self.stats
 
     def _loop(self, stop: threading.Event, writer, notifier: WatchedNotifier) -> None:
@@ -240,8 +385,10 @@ class EcuNode:
         triggers = self._receiver.triggers
         while not stop.is_set():
             notifier.check()
+            self._receiver.poll(self.clock())
+            self._drain()
             try:
-                trig = triggers.get(timeout=min(period, 0.05))
+                trig = triggers.get(timeout=min(period, 0.01))
             except queue.Empty:
                 trig = None
             while True:                  # a whole sample late: act on the newest sample only
@@ -261,53 +408,81 @@ class EcuNode:
             next_k = trig.k + 1
             self._step(trig, writer)
 
-    def _fresh(self, trig: _Trigger) -> bool:
-        """Every input had a valid frame younger than its timeout (3 cycles) at the sample
-        instant, i.e. at the bus timestamp of the triggering PLANT_STATUS.  Judged on bus
-        timestamps only, so the verdict does not depend on how fast this thread woke up
-        (a late ECU shows up as round trip and overruns instead)."""
+    def _missing(self, trig: _Trigger) -> str:
+        """Why the sample cannot run the controller ('' = every required message had a valid
+        frame younger than its timeout when the sample completed, and none is in a sequence
+        conflict).  Judged on bus timestamps only, so the verdict does not depend on how fast this
+        thread woke up (a late ECU shows up as round trip and overruns instead)."""
         for name, (values, stamp) in trig.inputs.items():
-            if values is None or stamp is None or trig.stamp_s - stamp >= self.monitor.timeout_s(name) - 1e-9:
-                return False
-        return True
+            state = trig.states.get(name, "VALID")
+            if state == "CONFLICT":
+                return f"{name} conflict"
+            if values is None or stamp is None:
+                return f"{name} {'no data' if state == 'NODATA' else 'timeout'}"
+            if trig.at_s - stamp >= self.monitor.timeout_s(name) - 1e-9:
+                return f"{name} timeout"
+        return ""
+
+    def _set_degraded(self, reason: str, trig: _Trigger) -> None:
+        if reason == self._degraded_reason:
+            return
+        if reason and not self._degraded_reason:
+            self.stats.degraded_episodes += 1
+            self.log_event(trig.at_s, "ECU", "degraded", f"{reason}: safe command, ControllerMode FALLBACK "
+                                                           f"(sample {trig.k})")
+        elif not reason:
+            self.log_event(trig.at_s, "ECU", "degraded_end", f"inputs valid again (sample {trig.k})")
+        else:
+            self.log_event(trig.at_s, "ECU", "degraded", f"now {reason} (sample {trig.k})")
+        self._degraded_reason = reason
 
     def _step(self, trig: _Trigger, writer) -> None:
         st, mon = self.stats, self.monitor
         k, plant_time_s, stamp = trig.k, trig.plant_time_s, trig.stamp_s
         st.steps += 1
-        valid = self._fresh(trig)
+        reason = self._missing(trig)
+        valid = not reason
+        self._set_degraded(reason, trig)
         row = dict(step=k, plant_time_s=plant_time_s, meas_valid=valid)
-        if not valid:
+        if valid:
+            m = trig.inputs[MEASUREMENTS][0]
+            b = trig.inputs[BATTERY][0] if BATTERY in trig.inputs else None
+            x = EcuInputs(plant_time_s, m["ModuleTemp"], m["InletAirTemp"], m["CellCurrent"],
+                          b["SOC"] if b else math.nan)
+            out = self.app.step(x)
+            st.fallback_steps += int(out.fallback)
+            if out.preview_outside:
+                st.preview_outside_steps += 1
+                if st.preview_outside_steps == 1 or st.preview_outside_steps % 100 == 0:
+                    self.log_event(trig.at_s, "ECU", "preview_outside",
+                                   f"plant time {plant_time_s:g} s outside the trip prediction "
+                                   f"({st.preview_outside_steps} samples so far; its end values are held)")
+            row.update(module_temp_c=x.module_temp_c, inlet_temp_c=x.inlet_temp_c, current_a=x.current_a,
+                       soc=x.soc)
+        else:
             st.meas_invalid_steps += 1
-            self._send_status(SolverStatus.INACTIVE, False, True, 0, 0.0, 0.0)
-            row.update(status=int(SolverStatus.INACTIVE), meas_reject_count=mon.reject_total(),
-                       overruns=st.overruns, wall_s=self.clock() - self._t0)
-            self._record(writer, row)
-            return
-        m = trig.inputs[MEASUREMENTS][0]
-        b = trig.inputs[BATTERY][0] if BATTERY in trig.inputs else None
-        x = EcuInputs(plant_time_s, m["ModuleTemp"], m["InletAirTemp"], m["CellCurrent"],
-                      b["SOC"] if b else math.nan)
-        out = self.app.step(x)
-        st.fallback_steps += int(out.fallback)
+            st.degraded_steps += 1
+            st.degraded_reasons[reason] = st.degraded_reasons.get(reason, 0) + 1
+            out = self.app.degraded(plant_time_s, reason)
         sent = self._send("ECU_FAN_COMMAND", FanVelocityCmd=out.fan_velocity_mps,
                           TemperingPowerCmd=out.tempering_power_w, ControllerMode=out.mode, ControlStep=k % 65536)
         t_sent = self.clock()
         round_trip = t_sent - stamp
         if sent:
             st.commands_sent += 1
+            self._last_cmd = (k, out.fan_velocity_mps, t_sent)
         if round_trip > self.sample_s / self.rtf:
             st.overruns += 1
-        self._send_status(out.status, out.fallback, False, out.iterations, out.turnaround_s, round_trip)
-        self._turnarounds.append(out.turnaround_s)
+        self._send_status(out.status, out.fallback, not valid, out.iterations, out.turnaround_s, round_trip)
+        if valid:
+            self._turnarounds.append(out.turnaround_s)
         self._round_trips.append(round_trip)
-        row.update(module_temp_c=x.module_temp_c, inlet_temp_c=x.inlet_temp_c, current_a=x.current_a, soc=x.soc,
-                   preview_current_a=out.preview_current_a, fan_velocity_mps=out.fan_velocity_mps,
+        row.update(preview_current_a=out.preview_current_a, fan_velocity_mps=out.fan_velocity_mps,
                    tempering_power_w=out.tempering_power_w, mode=out.mode, status=int(out.status),
                    iterations=out.iterations, fallback=out.fallback, solver_fallback=out.solver_fallback,
                    turnaround_s=out.turnaround_s, step_wall_s=out.step_wall_s, round_trip_s=round_trip,
                    meas_reject_count=mon.reject_total(), overruns=st.overruns, cost=out.cost,
-                   wall_s=t_sent - self._t0)
+                   degraded=reason, wall_s=t_sent - self._t0)
         self._record(writer, row)
 
     def _record(self, writer, row: dict) -> None:
@@ -324,6 +499,10 @@ class EcuNode:
         st.round_trip_p50_ms, st.round_trip_p99_ms = pct_ms(self._round_trips, 50), pct_ms(self._round_trips, 99)
         st.round_trip_max_ms = max(self._round_trips) * 1e3 if self._round_trips else math.nan
         st.meas_rejects = {n: self.monitor.rejects(n) for n in self.monitor.message_names}
+        self._drain()
+        st.meas_timeouts = dict(self._receiver.timeout_episodes)
+        st.events = dict(self.events.counts)
+        st.receive = receive_report(self.monitor, self.bus)
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "ecu_summary.json", st.__dict__)

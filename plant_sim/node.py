@@ -45,8 +45,8 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
 from dbc.bus import open_bus
-from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, WatchedNotifier, add_rt_priority,
-                              install_stop_handlers, pct_ms, set_realtime_priority, write_json)
+from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, EventLog, WatchedNotifier, add_rt_priority,
+                              install_stop_handlers, pct_ms, receive_report, set_realtime_priority, write_json)
 
 from .config import PlantConfig, plant_config, plant_cycle
 from .plant import build_plant
@@ -95,6 +95,11 @@ class PlantStats:
     frames_sent: dict = field(default_factory=dict)
     send_errors: int = 0
     finished: bool = False          # reached the end of the cycle (False: stopped early)
+    cmd_conflicts: int = 0          # sequence conflicts on ECU_FAN_COMMAND (a second sender)
+    cmd_conflict_steps: int = 0     # plant steps on the safe command because of a conflict
+    first_conflict_time_s: float = math.nan
+    events: dict = field(default_factory=dict)       # event -> count (plant_events.csv)
+    receive: dict = field(default_factory=dict)      # dbc.node_runtime.receive_report
 
 
 # ---------------------------------------------------------------------------- node
@@ -110,7 +115,8 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, plant, cfg: PlantConfig, *, platform: str = "phev",
                  realtime_factor: float = 1.0, command_cycle_s: float | None = None,
                  timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
-                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0):
+                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0,
+                 echo_events: bool = True):
         self.bus, self.plant, self.cfg = bus, plant, cfg
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -138,6 +144,9 @@ class PlantNode:
         self.rt_priority = int(rt_priority)          # 0: normal scheduling
         self.rows: list[dict] = []
         self.stats = PlantStats(realtime_factor=self.rtf, step_s=self.step_s)
+        self.events = EventLog("plant", self.out_dir / "plant_events.csv" if self.out_dir else None,
+                               echo=echo_events)
+        self._t0 = clock()
         self._ranges = {}
         self._trip_setup()
 
@@ -227,6 +236,7 @@ class PlantNode:
             if writer:
                 writer.close()
             self._finish()
+            self.events.close()
         return self.stats
 
     def _loop(self, stop: threading.Event, writer) -> None:
@@ -246,6 +256,8 @@ class PlantNode:
                 return
             if k % 100 == 0:
                 self._notifier.check()
+            if k % 10 == 0:
+                self._drain_events()
             deadline = t0 + k * wall_step
             now = clock()
             if now < deadline:
@@ -263,6 +275,8 @@ class PlantNode:
             if values is None:
                 applied, cmd_step, mode, timed_out = safe, -1, -1, True
                 st.safe_fan_steps += 1
+                if self.monitor.in_conflict(COMMAND, now):
+                    st.cmd_conflict_steps += 1
             else:
                 applied = (min(max(values["FanVelocityCmd"], 0.0), self.cfg.fan_max_mps),
                            min(max(values["TemperingPowerCmd"], 0.0), self.cfg.tempering_max_w))
@@ -313,7 +327,27 @@ class PlantNode:
         if writer:
             writer.write(row)
 
+    def plant_time_of(self, bus_time_s: float) -> float:
+        return (bus_time_s - self._t0) * self.rtf
+
+    def _drain_events(self) -> None:
+        """Log the command's E2E transitions; a sequence conflict (a second sender on
+        ECU_FAN_COMMAND) gets its own line and summary fields: the plant is then on its safe
+        command (the monitor invalidates the command at once) until the ID is quiet for a timeout."""
+        for ev in self.monitor.drain_events():
+            t = self.plant_time_of(ev.timestamp_s)
+            self.events.log(ev.timestamp_s, t, ev.message, ev.event, ev.detail)
+            if ev.event == "conflict" and ev.message == COMMAND:
+                st = self.stats
+                st.cmd_conflicts += 1
+                if math.isnan(st.first_conflict_time_s):
+                    st.first_conflict_time_s = t
+                self.events.log(ev.timestamp_s, t, "PLANT", "command_conflict",
+                                "a second sender on ECU_FAN_COMMAND: safe command until the ID is quiet "
+                                "for a command timeout")
+
     def _finish(self) -> None:
+        self._drain_events()
         st = self.stats
         lat = getattr(self, "_lateness", np.zeros(0))
         lat = lat[np.isfinite(lat)]
@@ -325,6 +359,8 @@ class PlantNode:
             st.actuation_delay_p50_s, st.actuation_delay_max_s = float(np.median(d)), float(d.max())
         st.cmd_accepted = self.monitor.accepted(COMMAND)
         st.cmd_rejects = self.monitor.rejects(COMMAND)
+        st.events = dict(self.events.counts)
+        st.receive = receive_report(self.monitor, self.bus)
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "plant_summary.json", st.__dict__)

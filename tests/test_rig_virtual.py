@@ -360,31 +360,38 @@ class _FakePlant:
                                    CmdTimeoutActive=0).to_message())
 
 
-def test_ecu_rejects_corrupt_measurements_and_withholds_the_command(tmp_path, rig):
+def test_ecu_rejects_corrupt_measurements_and_degrades_instead_of_going_silent(tmp_path, rig):
     """Plant frames with a bad CRC are rejected and counted (ECU_DIAG.MeasRejectCount); once the
-    last valid measurement is 3 cycles old the ECU reports MeasTimeoutActive and sends no command."""
+    last valid measurement is 3 cycles old the ECU reports MeasTimeoutActive and -- degraded mode,
+    issue 13 item 3; it used to send no command at all -- keeps commanding the thermostat's safe
+    fan (v_max = 24 m/s) with ControllerMode FALLBACK, logged on entry and exit."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
     ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
-                  realtime_factor=RTF)
+                  realtime_factor=RTF, out_dir=tmp_path / "ecu")
     th, stop = rig.start(ecu.run)
     assert ecu.ready.wait(10)
     fake = _FakePlant(rig.bus())
     period_wall = 0.1 / RTF
     corrupt = set(range(15, 28))            # plant time 1.5 .. 2.7 s: 13 corrupt measurement frames
     for i in range(41):                     # plant time 0 .. 4 s
-        fake.period(i / 10, 36.0, corrupt_meas=i in corrupt)
+        fake.period(i / 10, 32.0, corrupt_meas=i in corrupt)
         time.sleep(period_wall)
     time.sleep(0.05)
     stop.set()
     th.join(10)
     cmd_frames = rig.tap.decoded("ECU_FAN_COMMAND")
-    cmds = sorted(int(v["ControlStep"]) for _, v in cmd_frames)
-    assert cmds == [0, 1, 3, 4]             # at t = 2 s the last valid measurement was from t = 1.4 s
+    by_step = {int(v["ControlStep"]): v for _, v in cmd_frames}
+    assert sorted(by_step) == [0, 1, 2, 3, 4]           # no sample without a command
+    modes = DB.get_message_by_name("ECU_FAN_COMMAND").get_signal_by_name("ControllerMode").choices
+    fallback = next(k for k, v in modes.items() if str(v) == "FALLBACK")
+    # 32 degC is below the thermostat's 'on' temperature: the controller would command 0 m/s
+    assert [by_step[k]["FanVelocityCmd"] for k in (0, 1, 3, 4)] == [0.0] * 4
+    assert by_step[2]["FanVelocityCmd"] == pytest.approx(24.0) and by_step[2]["ControllerMode"] == fallback
+    assert all(by_step[k]["ControllerMode"] != fallback for k in (0, 1, 3, 4))
     status = rig.tap.decoded("ECU_STATUS")
-    for ts_cmd, _ in cmd_frames:            # the status sent with each command: inputs were fine
-        assert next(v for ts, v in status if ts > ts_cmd)["MeasTimeoutActive"] == 0
-    ts_cmd1, ts_cmd3 = cmd_frames[1][0], cmd_frames[2][0]
-    assert any(v["MeasTimeoutActive"] == 1 for ts, v in status if ts_cmd1 < ts < ts_cmd3)   # step 2
+    after = {k: next(v for ts, v in status if ts > ts_cmd) for ts_cmd, v in cmd_frames
+             for k in [int(v["ControlStep"])]}
+    assert [after[k]["MeasTimeoutActive"] for k in range(5)] == [0, 0, 1, 0, 0]
     diag = [v for _, v in rig.tap.decoded("ECU_DIAG")]
     # the first good frame after them comes 1.4 s after the last one: the message had timed
     # out, so it re-initialises the E2E state and is accepted whatever its counter
@@ -392,9 +399,70 @@ def test_ecu_rejects_corrupt_measurements_and_withholds_the_command(tmp_path, ri
     assert ecu.monitor.rejects("PLANT_MEASUREMENTS") == {"dlc": 0, "crc": 13, "range": 0, "wrong_sequence": 0,
                                                          "conflict": 0, "held": 0}
     row2 = [r for r in ecu.rows if r["step"] == 2]
-    assert row2 and not row2[0]["meas_valid"]
+    assert row2 and not row2[0]["meas_valid"] and row2[0]["degraded"] == "PLANT_MEASUREMENTS timeout"
     # at t = 1.5..1.7 s the measurement of t = 1.4 s is younger than 3 cycles and still used
     assert {r["step"] for r in ecu.rows if r["meas_valid"]} == {0, 1, 3, 4}
+    ev = [(r["event"], r["source"]) for r in ecu.events.rows]
+    assert ev.count(("degraded", "ECU")) == 1 and ev.count(("degraded_end", "ECU")) == 1
+    # the 3-cycle rule, supervised between samples: the measurement timed out at ~1.7 s
+    t_out = [r["plant_time_s"] for r in ecu.events.rows if r == {**r, "event": "timeout",
+                                                                  "source": "PLANT_MEASUREMENTS"}]
+    assert t_out and 1.5 < t_out[0] < 1.9
+    summary = __import__("json").loads((tmp_path / "ecu" / "ecu_summary.json").read_text())
+    assert summary["degraded_steps"] == 1 and summary["degraded_episodes"] == 1
+    assert summary["receive"]["messages"]["PLANT_MEASUREMENTS"]["crc"] == 13
+    assert (tmp_path / "ecu" / "ecu_events.csv").read_text().count("degraded") >= 2
+
+
+def test_ecu_sample_zero_is_taken_when_the_plant_sends_status_first(tmp_path, rig):
+    """The sampling rule does not depend on frame order: a plant that sends PLANT_STATUS before
+    its measurements (the DBC allows any order) gets every sample commanded, sample 0 included,
+    with the measurement of the same period.  The old rule (step on PLANT_STATUS with what had
+    arrived) lost sample 0 to such a plant."""
+    scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
+    ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
+                  realtime_factor=RTF)
+    th, stop = rig.start(ecu.run)
+    assert ecu.ready.wait(10)
+    bus, pk = rig.bus(), Packer("PLANT")
+    for i in range(31):                     # plant time 0 .. 3 s, STATUS first in each period
+        bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
+                         CmdTimeoutActive=0).to_message())
+        bus.send(pk.pack("PLANT_MEASUREMENTS", ModuleTemp=30.0 + i / 10, InletAirTemp=25.0,
+                         CellCurrent=10.0).to_message())
+        time.sleep(0.1 / RTF)
+    time.sleep(0.05)
+    stop.set()
+    th.join(10)
+    steps = sorted(int(v["ControlStep"]) for _, v in rig.tap.decoded("ECU_FAN_COMMAND"))
+    assert steps == [0, 1, 2, 3]
+    rows = {r["step"]: r for r in ecu.rows}
+    assert all(rows[k]["meas_valid"] for k in range(4))
+    assert rows[0]["module_temp_c"] == pytest.approx(30.0)       # sample 0's own measurement
+
+
+def test_ecu_flags_a_slow_measurement_stream_between_samples(tmp_path, rig):
+    """PLANT_MEASUREMENTS every 500 ms (5x its DBC period): at each 1 s sample instant the last
+    frame may be fresh, but the 3-cycle rule (300 ms) is broken between them; the ECU's
+    continuous supervision counts every gap."""
+    scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
+    ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
+                  realtime_factor=RTF)
+    th, stop = rig.start(ecu.run)
+    assert ecu.ready.wait(10)
+    bus, pk = rig.bus(), Packer("PLANT")
+    for i in range(41):
+        if i % 5 == 0:
+            bus.send(pk.pack("PLANT_MEASUREMENTS", ModuleTemp=30.0, InletAirTemp=25.0,
+                             CellCurrent=10.0).to_message())
+        bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
+                         CmdTimeoutActive=0).to_message())
+        time.sleep(0.1 / RTF)
+    stop.set()
+    th.join(10)
+    # 9 frames at 0, 0.5, .. 4.0 s: 8 gaps of 500 ms, each longer than the 300 ms timeout
+    assert ecu.stats.meas_timeouts["PLANT_MEASUREMENTS"] >= 8
+    assert ecu.stats.meas_timeouts["PLANT_STATUS"] == 0
 
 
 # ------------------------------------------------------------------------ processes, CLI
