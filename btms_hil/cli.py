@@ -126,6 +126,12 @@ def cmd_campaign(args) -> int:
     return campaign_main(args.rest)
 
 
+def cmd_test(args) -> int:
+    from .testcase import main as test_main
+
+    return test_main(args.rest)
+
+
 def cmd_scenarios(args) -> int:
     from .scenario import load_scenario, packaged_scenarios
 
@@ -154,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
             ("export-fmu", cmd_export_fmu, "the scenario's plant as an FMI 2.0 co-simulation FMU"),
             ("export-mdf", cmd_export_mdf, "a run's bus log decoded with the DBC into MF4 signals with units"),
-            ("campaign", cmd_campaign, "a matrix of MIL runs on Dask, results in one Parquet table")):
+            ("campaign", cmd_campaign, "a matrix of MIL runs on Dask, results in one Parquet table"),
+            ("test", cmd_test, "test cases (scenario + faults + assertions) with verdicts, JUnit XML and a report")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=func)
@@ -166,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
                "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu,
-               "export-mdf": cmd_export_mdf, "campaign": cmd_campaign}
+               "export-mdf": cmd_export_mdf, "campaign": cmd_campaign, "test": cmd_test}
 
 
 def main(argv=None) -> int:

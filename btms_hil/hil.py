@@ -127,18 +127,38 @@ class _Recorder:
 def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                    rt_priority: int = 0) -> dict:
     """Both nodes as threads on a python-can ``virtual`` channel named as the scenario's bus
-    (vcan0: the logs carry the real channel name), plus the bus recorder."""
+    (vcan0: the logs carry the real channel name), plus the bus recorder.  With ``faults:`` the
+    ECU is on its own channel (``vcan0.ecu``) and the fault insertion unit's gateway forwards
+    between the two (btms_hil.faults); the recorder records the plant's side."""
     from ecu_ctrl.node import EcuNode, build_application
     from plant_sim.node import build_node
 
+    from .faults import Gateway, RestartFault, ecu_channel
+
+    faults = scn.faults
+    restarts = [f for f in faults if isinstance(f, RestartFault)]
+    if any(f.node != "ecu" for f in restarts):
+        raise ConfigError(f"{scn.source}: faults: a restart of the plant needs two processes "
+                          f"(allowed in-process: node: ecu)")
     rig = replace(scn.rig, interface="virtual")
+    ecu_rig = replace(rig, channel=ecu_channel(rig.channel)) if faults else rig
     f = replace(scn.file, rig=rig)
-    app = build_application(f, trip_csv)
+
+    def make_ecu(bus, out_dir):
+        return EcuNode(bus, build_application(f, trip_csv), platform=scn.platform,
+                       realtime_factor=rig.realtime_factor, timeout_cycles=rig.command_timeout_cycles,
+                       out_dir=out_dir, keep_rows=False, rt_priority=_ecu_priority(rt_priority))
+
     recorder = _Recorder(rig, out)
-    buses = [open_bus(rig, node="PLANT"), open_bus(rig, node="ECU")]
-    ecu = EcuNode(buses[1], app, platform=scn.platform, realtime_factor=rig.realtime_factor,
-                  timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
-                  rt_priority=_ecu_priority(rt_priority))
+    buses = [open_bus(rig, node="PLANT"), open_bus(ecu_rig, node="ECU")]
+    gateway = None
+    if faults:
+        gw_buses = [open_bus(rig), open_bus(ecu_rig)]
+        buses += gw_buses
+        gateway = Gateway(gw_buses[0], gw_buses[1], faults, realtime_factor=rig.realtime_factor,
+                          command_period_s=scn.command_period_s, out_dir=out).start()
+    restart_plan = sorted(restarts, key=lambda r: r.start_s)
+    ecu = make_ecu(buses[1], out / "ecu.0" if restart_plan else out)
     plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority)
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
@@ -146,6 +166,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     ecu_th = _Thread("ecu", ecu.run, ecu_stop)
     plant_th = _Thread("plant", plant.run, plant_stop)
     interrupted = False
+    restarts_done = []
     try:
         ecu_th.start()
         if not ecu.ready.wait(READY_TIMEOUT_S) or ecu_th.error:
@@ -154,11 +175,27 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
         bar = Progress(plant.n_steps, f"HIL {scn.name} (in-process)", enabled=progress)
         try:
             while plant_th.is_alive():
-                plant_th.join(0.5)
+                plant_th.join(0.5 if not restart_plan else 0.01)
                 bar.update(plant.stats.steps - bar.n)
                 recorder.notifier.check()
                 if ecu_th.error:
                     break
+                t = plant.stats.plant_time_s
+                if restart_plan and ecu_th.is_alive() and t >= restart_plan[0].start_s:
+                    ecu_stop.set()                       # the ECU "dies": no frame after this instant
+                    ecu_th.join(STOP_TIMEOUT_S)
+                    buses[1].shutdown()                  # and its socket with it: nothing queues meanwhile
+                    restarts_done.append({"stopped_s": t})
+                elif restart_plan and not ecu_th.is_alive() and t >= restart_plan[0].end_s:
+                    r = restart_plan.pop(0)
+                    ecu_stop = threading.Event()
+                    buses[1] = open_bus(ecu_rig, node="ECU")
+                    ecu = make_ecu(buses[1], out if not restart_plan else out / f"ecu.{len(restarts_done)}")
+                    ecu_th = _Thread("ecu", ecu.run, ecu_stop)
+                    ecu_th.start()
+                    ecu.ready.wait(READY_TIMEOUT_S)
+                    restarts_done[-1].update(started_s=plant.stats.plant_time_s, fault_start_s=r.start_s,
+                                             fault_end_s=r.end_s)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -170,6 +207,8 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
         ecu_stop.set()
         if ecu_th.ident:
             ecu_th.join(STOP_TIMEOUT_S)
+        if gateway:
+            gateway.stop()
         recorder.close()
         for b in buses:
             b.shutdown()
@@ -179,7 +218,12 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
             raise th.error
     if interrupted:
         raise KeyboardInterrupt
-    return {"mode": "in-process", "bus": f"virtual:{rig.channel}"}
+    run = {"mode": "in-process", "bus": f"virtual:{rig.channel}"}
+    if gateway:
+        run["faults"] = {"ecu_bus": f"virtual:{ecu_rig.channel}", "injected": dict(gateway.counts),
+                         "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
+                         "restarts": restarts_done}
+    return run
 
 
 # ------------------------------------------------------------------ two processes
@@ -226,6 +270,9 @@ def _log_tail(out: Path, name: str) -> str:
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                   rt_priority: int = 0) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable)."""
+    if scn.file.faults:
+        raise ConfigError(f"{scn.source}: faults: the fault insertion unit runs in the in-process rig "
+                          f"(allowed: --in-process; the SocketCAN gateway is tests/test_faults.py's vcan test)")
     if scn.rig.interface == "virtual":
         raise ConfigError(f"{scn.source}: rig.interface: virtual connects threads of one process only "
                           f"(allowed: socketcan or a real CAN interface for two processes, or --in-process)")

@@ -41,6 +41,13 @@ class Scenario:
     controller = property(lambda self: dict(self.file.controller))     # the raw mapping (sweeps, reports)
     command_period_s = property(lambda self: self.file.command_period_s)
 
+    @property
+    def faults(self) -> tuple:
+        """The typed faults of the ``faults:`` list (btms_hil.faults)."""
+        from .faults import parse_faults
+
+        return parse_faults(self.file.faults, self.source)
+
     def resolve(self, path: str) -> Path:
         return self.file.resolve(path)
 
@@ -67,7 +74,7 @@ class Scenario:
         return {"name": f.name, "platform": f.platform, "cycle": f.cycle, "duration_s": f.duration_s,
                 "plant": dict(f.plant), "controller": dict(f.controller),
                 "rig": {k: v for k, v in asdict(f.rig).items() if v is not None},
-                "control_model": f.control_model}
+                "control_model": f.control_model, **({"faults": list(f.faults)} if f.faults else {})}
 
 
 def validate(f: ScenarioFile) -> Scenario:
@@ -76,6 +83,9 @@ def validate(f: ScenarioFile) -> Scenario:
 
     scn = Scenario(f, plant_config(f), parse_controller(f), load_control_model(f))
     plant_cycle(f)
+    from .faults import parse_faults
+
+    parse_faults(f.faults, f.source)
     problem = bus_log_problem(f.rig.bus_log)
     if problem:
         raise ConfigError(f"{f.where('rig.bus_log')}: {problem}")

@@ -8,6 +8,7 @@
     controller: {...}              # parsed by ecu_ctrl.registry only
     rig: {interface: socketcan, channel: vcan0, realtime_factor: 10, command_period_s: 1}
     control_model: control_model   # the ECU's control-model parameters (a packaged name or a YAML path)
+    faults: []                     # parsed by btms_hil.faults (the gateway between the two nodes)
 
 Each package parses only its own section through :func:`btms_schema.from_mapping`; the
 orchestration layer (``btms_hil.scenario``) validates all of them before anything runs.  The
@@ -79,6 +80,8 @@ class ScenarioFile:
     rig: RigConfig = spec(default_factory=RigConfig)
     control_model: str = spec("", doc="the ECU's control-model parameters: a packaged name or a YAML path "
                                       "('' = the thesis's eq. 3.21)")
+    faults: list[dict] = spec(default_factory=list, doc="fault insertion unit (btms_hil.faults): a list of "
+                                                         "{kind: loss | delay | ..., start_s, end_s, seed, ...}")
     source: str = spec("<defaults>", internal=True)     # the file it came from (messages name it)
     base_dir: str = spec(".", internal=True)            # relative paths resolve from its folder
 

@@ -98,6 +98,7 @@ class PlantStats:
     cmd_conflicts: int = 0          # sequence conflicts on ECU_FAN_COMMAND (a second sender)
     cmd_conflict_steps: int = 0     # plant steps on the safe command because of a conflict
     first_conflict_time_s: float = math.nan
+    first_conflict_bus_s: float = math.nan      # its bus time stamp
     events: dict = field(default_factory=dict)       # event -> count (plant_events.csv)
     receive: dict = field(default_factory=dict)      # dbc.node_runtime.receive_report
 
@@ -269,6 +270,7 @@ class PlantNode:
             t_us = k * step_us
             t_s = t_us / 1e6
             st.steps, st.plant_time_s = k, t_s
+            self._step_clock = (t_s, now)
 
             # the command for this step: latest valid, else the safe command
             values = self.monitor.latest(COMMAND) if self.monitor.is_valid(COMMAND, now) else None
@@ -328,7 +330,9 @@ class PlantNode:
             writer.write(row)
 
     def plant_time_of(self, bus_time_s: float) -> float:
-        return (bus_time_s - self._t0) * self.rtf
+        """Plant time at a bus time, from the current step (the loop may lag its deadlines)."""
+        t_s, now = getattr(self, "_step_clock", (0.0, self._t0))
+        return t_s + (bus_time_s - now) * self.rtf
 
     def _drain_events(self) -> None:
         """Log the command's E2E transitions; a sequence conflict (a second sender on
@@ -341,7 +345,7 @@ class PlantNode:
                 st = self.stats
                 st.cmd_conflicts += 1
                 if math.isnan(st.first_conflict_time_s):
-                    st.first_conflict_time_s = t
+                    st.first_conflict_time_s, st.first_conflict_bus_s = t, ev.timestamp_s
                 self.events.log(ev.timestamp_s, t, "PLANT", "command_conflict",
                                 "a second sender on ECU_FAN_COMMAND: safe command until the ID is quiet "
                                 "for a command timeout")

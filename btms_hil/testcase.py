@@ -1,0 +1,339 @@
+"""Test cases with verdicts: a scenario, its faults and assertions, run on the rig.
+
+    btms test CASE.yaml [CASE.yaml ...] [--out DIR] [--realtime-factor K] [--duration S]
+    btms test --suite                  # the packaged fault suite (btms_hil/testcases/*.yaml)
+
+A case file::
+
+    name: loss_20pct
+    description: 20 % of the frames lost each way
+    scenario: us06_hot_rule_based       # packaged name, or a path relative to the case file
+    changes: {duration_s: 120}          # top-level scenario keys replaced (validated again)
+    faults: [{kind: loss, probability: 0.2}]      # btms_hil.faults
+    expect:                             # metric: {min: .., max: ..} (either end may be left out)
+      safe_fan_s: {max: 5}
+
+Every case and every assertion is validated before the first case runs.  Each case is a HIL
+run (in-process: both nodes as threads, the fault gateway between them) in DIR/<name>/; the
+metrics are read from the run folder (plant.csv, the nodes' summaries, faults.csv); MIL runs
+only when a case asserts on ``mil_hil_max_temp_diff_k``.  Written to DIR: ``junit.xml`` (one
+testcase per case, a failure per broken assertion), ``report.md`` and ``results.json`` (every
+metric of every case; the README's table is generated from it).  Exit status 0 when every
+case passes, 1 when one fails, 2 for bad input.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+
+from btms_schema import BtmsError, ConfigError, from_mapping, load_yaml, spec
+from dbc.node_runtime import EXIT_USAGE, ArgumentParser, write_json
+
+PACKAGED_DIR = Path(__file__).resolve().parent / "testcases"
+ROW_S = 0.1          # plant.csv has one row per PLANT_MEASUREMENTS cycle
+
+METRICS = {
+    "peak_temp_c": "highest module temperature [C]",
+    "time_above_40_s": "plant time with the module above 40 C [s]",
+    "safe_fan_s": "plant time on the safe command after the first applied command [s]",
+    "safe_within_cycles": "command periods from the first fault's start to the plant's safe state",
+    "cmd_rejects": "command frames rejected as errors at the plant (crc, dlc, range, sequence, conflict, held)",
+    "meas_rejects": "plant frames rejected as errors at the ECU",
+    "cmd_repeats": "repeated command frames at the plant (not errors)",
+    "meas_repeats": "repeated plant frames at the ECU (not errors)",
+    "frames_lost": "counter gaps at both receivers (frames that never arrived)",
+    "ecu_overruns": "controller samples the ECU missed or answered late",
+    "plant_overruns": "plant steps whose work ended after the next deadline",
+    "command_availability": "fraction of controller samples whose command the plant applied",
+    "degraded_samples": "ECU samples commanded in degraded mode",
+    "fan_mismatch_samples": "ECU samples whose FanVelocityApplied differed from the command",
+    "cmd_conflicts": "sequence conflicts on ECU_FAN_COMMAND at the plant",
+    "conflict_detect_s": "from the first spoofed frame to the plant's conflict flag [s, bus time x real-time factor]",
+    "restart_first_frame_accepted": "1 if the plant applied the restarted ECU's first command",
+    "mil_hil_max_temp_diff_k": "max |T_HIL - T_MIL| on the controller's sample grid [K]",
+}
+_REJECT_KEYS = ("dlc", "crc", "range", "wrong_sequence", "conflict", "held")
+
+
+@dataclass(frozen=True)
+class Bound:
+    min: float | None = spec(None)
+    max: float | None = spec(None)
+
+    def check(self) -> None:
+        if self.min is None and self.max is None:
+            raise ConfigError("expected min and/or max (allowed: {min: X}, {max: Y}, {min: X, max: Y})")
+
+    def holds(self, value: float) -> bool:
+        if value is None or not math.isfinite(value):
+            return False
+        return (self.min is None or value >= self.min - 1e-12) and (self.max is None or value <= self.max + 1e-12)
+
+    def text(self) -> str:
+        if self.min is not None and self.max is not None:
+            return f"{self.min:g} <= x <= {self.max:g}" if self.min != self.max else f"= {self.min:g}"
+        return f">= {self.min:g}" if self.min is not None else f"<= {self.max:g}"
+
+
+@dataclass(frozen=True)
+class TestCase:
+    __test__ = False            # not a pytest class
+
+    name: str = spec(doc="the case's name (its run folder)")
+    scenario: str = spec(doc="packaged scenario name or a path relative to the case file")
+    description: str = spec("")
+    changes: dict = spec(default_factory=dict, doc="top-level scenario keys replaced")
+    faults: list[dict] = spec(default_factory=list)
+    expect: dict = spec(default_factory=dict, doc="metric: {min, max}")
+    source: str = spec("<case>", internal=True)
+    base_dir: str = spec(".", internal=True)
+
+    def bounds(self) -> dict[str, Bound]:
+        out = {}
+        for key, value in self.expect.items():
+            if key not in METRICS:
+                raise ConfigError(f"{self.source}: expect.{str(key)[:40]}: unknown metric (allowed: "
+                                  f"{', '.join(METRICS)})")
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                value = {"min": value, "max": value}
+            out[key] = from_mapping(Bound, value, f"{self.source}: expect.{key}")
+        return out
+
+
+def load_case(path: str | Path):
+    """(TestCase, its Scenario) -- both validated (faults too)."""
+    from .scenario import PACKAGED_DIR as SCN_DIR, load_scenario
+
+    path = Path(path)
+    case = from_mapping(TestCase, load_yaml(path), str(path), source=str(path), base_dir=str(path.resolve().parent))
+    case.bounds()
+    scn_path = Path(case.scenario)
+    if not scn_path.is_absolute() and (Path(case.base_dir) / scn_path).exists():
+        scn_path = Path(case.base_dir) / scn_path
+    elif not scn_path.exists() and (SCN_DIR / f"{case.scenario}.yaml").exists():
+        scn_path = SCN_DIR / f"{case.scenario}.yaml"
+    try:
+        scn = load_scenario(scn_path)
+        scn = scn.replace(**dict(case.changes, faults=list(case.faults), name=case.name))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return case, scn
+
+
+def packaged_cases() -> list[Path]:
+    return sorted(PACKAGED_DIR.glob("*.yaml"))
+
+
+# ------------------------------------------------------------------------ metrics
+
+def _read(out: Path, name: str) -> dict:
+    p = out / name
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def metrics(scn, out: Path, run: dict) -> dict:
+    """Every metric of a recorded run folder (NaN where it does not apply)."""
+    from .faults import RestartFault, SpoofFault
+    from .hil import read_csv
+
+    p = read_csv(out / "plant.csv")
+    ps, es = _read(out, "plant_summary.json"), _read(out, "ecu_summary.json")
+    t, temp, safe = p["time_s"], p["module_temp_c"], p["safe_fan_active"] == 1
+    first_cmd = ps.get("first_command_time_s")
+    first_cmd = math.inf if first_cmd is None else first_cmd
+    period = scn.command_period_s
+    m = {k: math.nan for k in METRICS}
+    m["peak_temp_c"] = float(np.nanmax(temp))
+    m["time_above_40_s"] = float(np.sum(temp[:-1] > 40.0) * ROW_S)
+    m["safe_fan_s"] = float(np.sum(safe[:-1] & (t[:-1] >= first_cmd)) * ROW_S)
+    faults = scn.faults
+    if faults:
+        t0 = min(f.start_s for f in faults)
+        after = t[(t >= t0) & safe]
+        m["safe_within_cycles"] = float((after[0] - t0) / period) if after.size else math.inf
+    prx = ps.get("receive", {}).get("totals", {})
+    erx = es.get("receive", {}).get("totals", {})
+    m["cmd_rejects"] = float(sum(prx.get(k, 0) for k in _REJECT_KEYS))
+    m["meas_rejects"] = float(sum(erx.get(k, 0) for k in _REJECT_KEYS))
+    m["cmd_repeats"], m["meas_repeats"] = float(prx.get("repeated", 0)), float(erx.get("repeated", 0))
+    m["frames_lost"] = float(prx.get("lost", 0) + erx.get("lost", 0))
+    m["ecu_overruns"] = float(es.get("overruns", math.nan))
+    m["plant_overruns"] = float(ps.get("overruns", math.nan))
+    steps = p["cmd_step"][np.isfinite(p["cmd_step"]) & (p["cmd_step"] >= 0)]
+    n_samples = int(math.floor(t[-1] / period + 1e-9)) if t.size else 0
+    m["command_availability"] = len(set(steps.astype(int).tolist())) / n_samples if n_samples else math.nan
+    m["degraded_samples"] = float(es.get("degraded_steps", math.nan))
+    m["fan_mismatch_samples"] = float(es.get("fan_mismatch_samples", math.nan))
+    m["cmd_conflicts"] = float(ps.get("cmd_conflicts", 0))
+    spoofs = [f for f in faults if isinstance(f, SpoofFault)]
+    if spoofs:
+        # both in bus time (the two clocks of plant time can differ under load), scaled to plant s
+        fc = ps.get("first_conflict_bus_s")
+        first_spoof = _first_fault_time(out, "spoof")
+        m["conflict_detect_s"] = ((fc - first_spoof) * scn.rig.realtime_factor
+                                  if fc is not None and first_spoof is not None else math.inf)
+    restarts = run.get("faults", {}).get("restarts", [])
+    if any(isinstance(f, RestartFault) for f in faults) and restarts and "started_s" in restarts[-1]:
+        e = read_csv(out / "ecu.csv")
+        first_step = int(e["step"][0]) if e.get("step") is not None and e["step"].size else -1
+        late = p["cmd_step"][t >= restarts[-1]["started_s"]]
+        late = late[np.isfinite(late) & (late >= 0)]
+        m["restart_first_frame_accepted"] = float(late.size > 0 and int(late[0]) == first_step)
+    cmp = _read(out, "hil.json").get("comparison", {})
+    if cmp:
+        m["mil_hil_max_temp_diff_k"] = float(cmp["max_abs_temp_diff_k"])
+    return m
+
+
+def _first_fault_time(out: Path, kind: str) -> float | None:
+    import csv
+
+    with (out / "faults.csv").open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row["kind"] == kind:
+                return float(row["bus_time_s"])
+    return None
+
+
+# ------------------------------------------------------------------------ running
+
+@dataclass
+class CaseResult:
+    name: str
+    description: str
+    passed: bool
+    metrics: dict
+    checks: list = field(default_factory=list)      # (metric, bound text, value, ok)
+    wall_s: float = 0.0
+    error: str = ""
+    run: dict = field(default_factory=dict)
+
+
+def run_case(case: TestCase, scn, out: Path, *, progress: bool = False) -> CaseResult:
+    from .hil import record_hil, report_hil
+    from .runfolder import RunFolder
+
+    w0 = time.monotonic()
+    bounds = case.bounds()
+    with RunFolder(out, force=True) as folder:
+        run = record_hil(scn, folder.path, in_process=True, progress=progress)
+        if "mil_hil_max_temp_diff_k" in bounds:
+            report_hil(scn, folder.path, progress=progress)
+        m = metrics(scn, folder.path, run)
+    checks = [(k, b.text(), m[k], b.holds(m[k])) for k, b in bounds.items()]
+    return CaseResult(case.name, case.description, all(c[3] for c in checks), m, checks,
+                      time.monotonic() - w0, run=run)
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_junit(results: list[CaseResult], path: Path, suite: str = "btms-faults") -> Path:
+    root = ET.Element("testsuites")
+    ts = ET.SubElement(root, "testsuite", name=suite, tests=str(len(results)),
+                       failures=str(sum(not r.passed for r in results)), errors="0",
+                       time=f"{sum(r.wall_s for r in results):.3f}")
+    for r in results:
+        tc = ET.SubElement(ts, "testcase", classname=suite, name=r.name, time=f"{r.wall_s:.3f}")
+        for metric, bound, value, ok in r.checks:
+            if not ok:
+                ET.SubElement(tc, "failure", message=f"{metric} = {_fmt(value)}, expected {bound}",
+                              type="AssertionError").text = METRICS[metric]
+        props = ET.SubElement(tc, "properties")
+        for k, v in r.metrics.items():
+            ET.SubElement(props, "property", name=k, value=_fmt(v))
+    ET.indent(root)
+    path.write_text(ET.tostring(root, encoding="unicode") + "\n")
+    return path
+
+
+def write_markdown(results: list[CaseResult], path: Path, header: str) -> Path:
+    lines = [f"# Fault suite: {sum(r.passed for r in results)}/{len(results)} cases pass", "", header, "",
+             "| case | verdict | assertions | description |", "|---|---|---|---|"]
+    for r in results:
+        checks = "; ".join(f"{'' if ok else '**'}{k} = {_fmt(v)} ({b}){'' if ok else '**'}"
+                           for k, b, v, ok in r.checks)
+        lines.append(f"| {r.name} | {'PASS' if r.passed else 'FAIL'} | {checks} | {r.description} |")
+    lines += ["", "Metrics: " + "; ".join(f"`{k}`: {v}" for k, v in METRICS.items()) + ".", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv=None, prog: str = "btms test") -> int:
+    ap = ArgumentParser(prog=prog, description="Run test cases (scenario + faults + assertions) with verdicts.")
+    ap.add_argument("cases", nargs="*", help="case YAML files")
+    ap.add_argument("--suite", action="store_true", help="the packaged fault suite (btms_hil/testcases)")
+    ap.add_argument("--out", help="folder (default runs/<time>_test)")
+    ap.add_argument("--realtime-factor", type=float, metavar="K", help="override rig.realtime_factor of every case")
+    ap.add_argument("--duration", type=float, metavar="S", help="override duration_s of every case")
+    ap.add_argument("-k", metavar="NAME", action="append", help="only cases whose name contains NAME")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    paths = [Path(c) for c in args.cases] + (packaged_cases() if args.suite else [])
+    if not paths:
+        ap.error("no case given (allowed: CASE.yaml ... or --suite)")
+    try:
+        loaded = []
+        for p in paths:
+            case, scn = load_case(p)
+            if args.k and not any(k in case.name for k in args.k):
+                continue
+            changes = {}
+            if args.realtime_factor:
+                changes["rig"] = dict(scn.mapping()["rig"], realtime_factor=args.realtime_factor)
+            if args.duration:
+                changes["duration_s"] = args.duration
+            if changes:
+                scn = scn.replace(**changes)
+            loaded.append((case, scn))
+        names = [c.name for c, _ in loaded]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(f"name: {dup[0]!r} is given twice (allowed: distinct case names)")
+    except BtmsError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    top = Path(args.out) if args.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_test"
+    top.mkdir(parents=True, exist_ok=True)
+    results = []
+    load0 = os.getloadavg()[0]
+    for case, scn in loaded:
+        try:
+            r = run_case(case, scn, top / case.name, progress=not args.quiet)
+        except BtmsError as exc:
+            r = CaseResult(case.name, case.description, False, {}, [("run", "completes", math.nan, False)],
+                           error=str(exc))
+        results.append(r)
+        print(f"{prog}: {r.name}: {'PASS' if r.passed else 'FAIL'} ({r.wall_s:.1f} s) "
+              + "; ".join(f"{k} = {_fmt(v)} ({b})" for k, b, v, ok in r.checks), file=sys.stderr, flush=True)
+    rtf = {s.rig.realtime_factor for _, s in loaded}
+    header = (f"In-process rig (plant and ECU threads on python-can `virtual`, the fault gateway between "
+              f"them), real-time factor {', '.join(f'{x:g}' for x in sorted(rtf))}; host load "
+              f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs).  "
+              f"Command: `{prog} {' '.join(argv if argv is not None else sys.argv[1:])}`.")
+    write_junit(results, top / "junit.xml")
+    write_markdown(results, top / "report.md", header)
+    write_json(top / "results.json", {"header": header, "cases": [
+        {"name": r.name, "description": r.description, "passed": r.passed, "metrics": r.metrics,
+         "checks": [{"metric": k, "bound": b, "value": v, "ok": ok} for k, b, v, ok in r.checks],
+         "wall_s": r.wall_s, "error": r.error, "faults_injected": r.run.get("faults", {}).get("injected", {})}
+        for r in results]})
+    print(f"wrote {top}/ (junit.xml, report.md, results.json): {sum(r.passed for r in results)}/{len(results)} pass")
+    return 0 if all(r.passed for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(prog="python -m btms_hil.testcase"))
