@@ -1,0 +1,253 @@
+"""The fault insertion unit (btms_hil.faults), test cases with verdicts (btms test), logs that
+survive a kill.
+
+The gateway's faults are checked against the contract's own receiver (dbc.MessageMonitor) or an
+independent count: what a loss rate gives is a binomial count, what a bit flip gives is a CRC
+reject, what a re-packed sensor gives is an accepted frame with the falsified value.  The
+packaged suite then runs in-process with its verdicts (a shorter window at 8x real time here;
+the published numbers come from the full 120 s at 1x, see the README section).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import can
+import pytest
+
+from btms_hil.faults import Gateway, parse_faults
+from btms_hil import testcase
+from btms_hil.testcase import load_case, packaged_cases
+from btms_schema import ConfigError
+from dbc import MessageMonitor, Packer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------ the faults: list
+
+@pytest.mark.parametrize("item, problem", [
+    ({"kind": "lose"}, "faults[0].kind: 'lose' is not allowed (allowed: loss | delay"),
+    ({"kind": "loss", "probability": 1.5}, "faults[0].probability: 1.5 is out of range"),
+    ({"kind": "loss", "start_s": 10, "end_s": 5}, "faults[0]: end_s: 5 is not after start_s = 10"),
+    ({"kind": "stuck", "message": "PLANT_MEASURMENTS"}, "'PLANT_MEASURMENTS' is not a DBC message"),
+    ({"kind": "sensor", "signal": "SOC"}, "faults[0].signal: 'SOC' is not allowed (allowed: ModuleTemp"),
+    ({"kind": "restart", "node": "ecu", "start_s": 3}, "end_s: required for a restart"),
+    ({"kind": "loss", "probabilty": 0.1}, "did you mean 'probability'?"),
+])
+def test_a_bad_fault_is_one_line_naming_the_key(item, problem):
+    with pytest.raises(ConfigError) as exc:
+        parse_faults([item], "case.yaml")
+    assert problem in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_bad_case_file_exits_2_before_anything_runs(tmp_path, capsys):
+    case = tmp_path / "c.yaml"
+    case.write_text("name: c\nscenario: us06_hot_rule_based\nexpect: {safe_fan: {max: 1}}\n")
+    assert testcase.main([str(case), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"btms test: {case}: expect.safe_fan: unknown metric (allowed: peak_temp_c")
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ the gateway alone
+
+class _Pair:
+    """Plant side and ECU side virtual channels with the gateway between them; the test is both
+    nodes (sends on one side, receives on the other)."""
+
+    def __init__(self, faults, rtf=1.0):
+        ch = f"fiu-{uuid.uuid4().hex[:8]}"
+        self.plant = can.Bus(interface="virtual", channel=ch)
+        self.ecu = can.Bus(interface="virtual", channel=ch + ".ecu")
+        self.gw_buses = [can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch + ".ecu")]
+        self.gw = Gateway(*self.gw_buses, parse_faults(faults, "t"), realtime_factor=rtf).start()
+        self.pk = Packer("PLANT")
+
+    def status(self, t_s):
+        self.plant.send(self.pk.pack("PLANT_STATUS", PlantTime=t_s, FanVelocityApplied=0.0, SafeFanActive=0,
+                                     CmdTimeoutActive=0).to_message())
+
+    def drain(self, bus, settle_s=0.3):
+        out, end = [], time.time() + settle_s
+        while True:
+            msg = bus.recv(timeout=max(end - time.time(), 0.0))
+            if msg is None:
+                return out
+            out.append(msg)
+            end = time.time() + settle_s
+
+    def close(self):
+        self.gw.stop()
+        for b in [self.plant, self.ecu, *self.gw_buses]:
+            b.shutdown()
+
+
+def _meas(pk, temp_c=30.0):
+    return pk.pack("PLANT_MEASUREMENTS", ModuleTemp=temp_c, InletAirTemp=25.0, CellCurrent=10.0).to_message()
+
+
+def test_loss_rate_and_bursts_match_the_requested_statistics():
+    """2000 frames at 20 % random loss: the forwarded count is within 4 sigma of the binomial
+    mean; in bursts of 5 the mean rate is the same but every loss run is a multiple of 5."""
+    n = 2000
+    for burst in (1, 5):
+        pair = _Pair([{"kind": "loss", "probability": 0.2, "burst_frames": burst, "seed": 11}])
+        try:
+            pk = Packer("PLANT")
+            for i in range(n):
+                pair.plant.send(pk.pack("PLANT_DIAG", CmdRejectCount=i % 60000, PlantOverruns=0,
+                                        StepJitterMax=0.0).to_message())
+            got = pair.drain(pair.ecu)
+        finally:
+            pair.close()
+        sigma = math.sqrt(n * 0.2 * 0.8) * (math.sqrt(burst) if burst > 1 else 1)
+        assert abs((n - len(got)) - 0.2 * n) < 4 * sigma
+        seen = sorted(_diag_index(m) for m in got)
+        gaps, prev = [], -1
+        for idx in seen:
+            if idx - prev > 1:
+                gaps.append(idx - prev - 1)
+            prev = idx
+        if burst > 1:
+            assert gaps and all(g % burst == 0 for g in gaps)
+        else:
+            assert any(g == 1 for g in gaps)
+
+
+def _diag_index(msg) -> int:
+    from dbc import load_database
+
+    return int(load_database().get_message_by_name("PLANT_DIAG").decode(msg.data)["CmdRejectCount"])
+
+
+def test_bit_errors_are_caught_by_the_crc_and_sensor_faults_pass_it():
+    """A flipped bit fails the receiver's CRC; a sensor offset re-packed by the gateway is accepted
+    (valid CRC and counter) with the falsified value -- only plausibility could catch it."""
+    pair = _Pair([{"kind": "bit_error", "probability": 1.0, "messages": ["PLANT_DIAG"], "seed": 3},
+                  {"kind": "sensor", "signal": "ModuleTemp", "offset": 5.0}])
+    try:
+        pk = Packer("PLANT")
+        for i in range(40):
+            pair.plant.send(_meas(pk, 30.0))
+            pair.plant.send(pk.pack("PLANT_DIAG", CmdRejectCount=0, PlantOverruns=0, StepJitterMax=0.0).to_message())
+        got = pair.drain(pair.ecu)
+    finally:
+        pair.close()
+    mon = MessageMonitor("ECU")
+    for i, m in enumerate(got):
+        mon.update(m.arbitration_id, m.data, i * 0.05)
+    assert mon.counts("PLANT_DIAG")["crc"] == 40 and mon.accepted("PLANT_DIAG") == 0
+    assert mon.accepted("PLANT_MEASUREMENTS") == 40 and mon.reject_total("PLANT_MEASUREMENTS") == 0
+    assert mon.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == pytest.approx(35.0)
+
+
+def test_stuck_frame_is_a_byte_exact_replay_and_the_message_times_out():
+    """A stuck PLANT_MEASUREMENTS (from plant time 1 s) forwards its last frame before the fault
+    again and again: the receiver counts repeats, never an error, and the message times out."""
+    pair = _Pair([{"kind": "stuck", "message": "PLANT_MEASUREMENTS", "start_s": 1.0}])
+    try:
+        pk = Packer("PLANT")
+        for i in range(20):                  # plant time 0 .. 1.9 s
+            pair.plant.send(_meas(pk, 30.0 + i))
+            pair.status(i / 10)
+            time.sleep(0.01)
+        got = pair.drain(pair.ecu)
+    finally:
+        pair.close()
+    meas = [m for m in got if m.arbitration_id == _meas(Packer("PLANT")).arbitration_id]
+    assert len(meas) == 20 and len({bytes(m.data) for m in meas[10:]}) == 1
+    mon = MessageMonitor("ECU")
+    for i, m in enumerate(meas):
+        mon.update(m.arbitration_id, m.data, i * 0.1)
+    assert mon.counts("PLANT_MEASUREMENTS")["repeated"] >= 9 and mon.reject_total() == 0
+    assert not mon.is_valid("PLANT_MEASUREMENTS", 1.9)
+
+
+# ------------------------------------------------------------------ the packaged suite
+
+def test_packaged_cases_validate():
+    names = [load_case(p)[0].name for p in packaged_cases()]
+    assert len(names) >= 12 and len(set(names)) == len(names)
+
+
+def test_packaged_fault_suite_in_process_passes_with_its_verdicts(tmp_path):
+    """Every packaged case (issue 13's table) in the in-process rig, 40 s at 8x real time: the
+    verdicts of the targets (20 % loss -> <= 5 s safe fan, bit errors -> 0 s, duplicates -> 0
+    error rejects, babbling node -> 0 lost / 0 overruns / 0 s, spoof flagged within a command
+    cycle, ECU restart accepted from its first frame, a stuck measurement -> degraded commands,
+    not silence)."""
+    out = tmp_path / "suite"
+    rc = testcase.main(["--suite", "--realtime-factor", "8", "--duration", "40", "--out", str(out), "--quiet"])
+    res = json.loads((out / "results.json").read_text())
+    failed = {c["name"]: [k for k in c["checks"] if not k["ok"]] for c in res["cases"] if not c["passed"]}
+    load = os.getloadavg()[0]
+    assert rc == 0, f"failed cases {failed} (host load {load:.1f})"
+    suite = ET.parse(out / "junit.xml").getroot().find("testsuite")
+    assert suite.get("tests") == str(len(res["cases"])) and suite.get("failures") == "0"
+    by = {c["name"]: c["metrics"] for c in res["cases"]}
+    # discriminating baselines: the faults did act
+    assert by["duplicate_all"]["meas_repeats"] > 100 and by["baseline"]["meas_repeats"] == 0
+    assert by["bit_errors_5pct"]["meas_rejects"] > 0 and by["baseline"]["meas_rejects"] == 0
+    assert by["stuck_measurements"]["degraded_samples"] >= 8 and by["baseline"]["degraded_samples"] == 0
+    assert by["baseline"]["cmd_conflicts"] == 0
+    assert (out / "spoofed_command" / "faults.csv").read_text().count(",spoof,") >= 10
+    assert "| spoofed_command | PASS |" in (out / "report.md").read_text()
+
+
+# ------------------------------------------------------------------ logs that survive a kill
+
+_WRITER = """
+import sys, time
+from pathlib import Path
+from dbc.node_runtime import CsvRows
+w = CsvRows(Path(sys.argv[1]), ["i", "x"])
+for i in range(100000):
+    w.write({"i": i, "x": 0.5})
+    print(i, flush=True)
+    time.sleep(0.002)
+"""
+
+
+def test_csv_rows_written_before_a_kill_9_are_on_disk(tmp_path):
+    """Every row CsvRows has written when the process is killed with SIGKILL is in the file (one
+    os.write per row; nothing waits in a user-space buffer)."""
+    path = tmp_path / "rows.csv"
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    last = -1
+    for line in proc.stdout:
+        last = int(line)
+        if last >= 200:
+            break
+    proc.kill()
+    proc.wait()
+    rows = path.read_text().splitlines()
+    assert rows[0] == "i,x"
+    assert int(rows[-1].split(",")[0]) >= last        # the printed row (and perhaps one more)
+
+
+def test_ecu_process_writes_its_summary_on_sigterm(tmp_path):
+    scn = tmp_path / "s.yaml"
+    scn.write_text("name: s\nplatform: phev\ncycle: us06\nduration_s: 20\ncontroller: {type: rule_based}\n"
+                   f"rig: {{interface: virtual, channel: term-{uuid.uuid4().hex[:6]}, realtime_factor: 10}}\n")
+    out = tmp_path / "ecu"
+    proc = subprocess.Popen([sys.executable, "-m", "ecu_ctrl.node", str(scn), "--out", str(out)], cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stderr=subprocess.PIPE, text=True)
+    end = time.time() + 60
+    while not (out / "ecu.ready").exists() and time.time() < end and proc.poll() is None:
+        time.sleep(0.05)
+    assert (out / "ecu.ready").exists()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0
+    summary = json.loads((out / "ecu_summary.json").read_text())
+    assert summary["steps"] == 0 and "receive" in summary and summary["wall_s"] > 0
