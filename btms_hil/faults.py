@@ -23,8 +23,9 @@ frame's own counter), so CRC and counter stay valid: only plausibility can catch
 side; ``spoof`` sends an ECU_FAN_COMMAND with a valid CRC and the counter continuing the
 ECU's, half a command period after each genuine one (a node without the SecOC key);
 ``restart`` stops the node at ``start_s`` and starts a fresh one (counters from 0) at
-``end_s`` -- in the in-process rig a new node thread, with processes a kill -9 and a new
-process.
+``end_s`` -- in the in-process rig (ECU only) a new node thread on a new bus, with processes
+a SIGKILL and a new process (``end_s`` 0: killed for good; a restarted plant starts its trip
+again from plant time 0).
 
 The rig wiring: in-process the plant is on python-can ``virtual`` channel ``rig.channel``, the
 ECU on ``rig.channel + ".ecu"``, and :class:`Gateway` forwards between them; in the VM the
@@ -36,6 +37,7 @@ import heapq
 import itertools
 import math
 import random
+import re
 import threading
 import time
 from dataclasses import dataclass, field
@@ -146,11 +148,6 @@ class RestartFault(_Fault):
 
     node: str = spec("ecu", choices=("ecu", "plant"))
 
-    def check(self) -> None:
-        super().check()
-        if not self.end_s:
-            raise ConfigError("end_s: required for a restart (allowed: the plant time the node starts again)")
-
 
 KINDS = {"loss": LossFault, "delay": DelayFault, "duplicate": DuplicateFault, "reorder": ReorderFault,
          "bit_error": BitErrorFault, "stuck": StuckFault, "sensor": SensorFault, "babble": BabbleFault,
@@ -185,9 +182,16 @@ def kind_of(fault) -> str:
     return next(k for k, c in KINDS.items() if type(fault) is c)
 
 
-def ecu_channel(channel: str) -> str:
-    """The ECU's virtual channel in an in-process rig with faults."""
-    return channel + ECU_CHANNEL_SUFFIX
+def ecu_channel(channel: str, interface: str = "virtual") -> str:
+    """The ECU's channel in a rig with faults: in-process ``<channel>.ecu``; on SocketCAN the
+    next interface number (vcan0 -> vcan1, the VM's pair)."""
+    if interface == "virtual":
+        return channel + ECU_CHANNEL_SUFFIX
+    m = re.match(r"^(.*?)(\d+)$", channel)
+    if not m:
+        raise ConfigError(f"rig.channel: {channel!r} has no interface number for the ECU's side of the fault "
+                          f"gateway (allowed: e.g. vcan0, whose ECU side is vcan1)")
+    return f"{m.group(1)}{int(m.group(2)) + 1}"
 
 
 # ---------------------------------------------------------------------------- gateway

@@ -137,11 +137,11 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
 
     faults = scn.faults
     restarts = [f for f in faults if isinstance(f, RestartFault)]
-    if any(f.node != "ecu" for f in restarts):
-        raise ConfigError(f"{scn.source}: faults: a restart of the plant needs two processes "
-                          f"(allowed in-process: node: ecu)")
+    if any(f.node != "ecu" or not f.end_s for f in restarts):
+        raise ConfigError(f"{scn.source}: faults: restart: in-process only the ECU restarts, at its end_s "
+                          f"(allowed: node: ecu with end_s > start_s; a killed plant needs two processes)")
     rig = replace(scn.rig, interface="virtual")
-    ecu_rig = replace(rig, channel=ecu_channel(rig.channel)) if faults else rig
+    ecu_rig = replace(rig, channel=ecu_channel(rig.channel, "virtual")) if faults else rig
     f = replace(scn.file, rig=rig)
 
     def make_ecu(bus, out_dir):
@@ -269,16 +269,23 @@ def _log_tail(out: Path, name: str) -> str:
 
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                   rt_priority: int = 0) -> dict:
-    """Plant and ECU as two OS processes on the scenario's bus (same python executable)."""
-    if scn.file.faults:
-        raise ConfigError(f"{scn.source}: faults: the fault insertion unit runs in the in-process rig "
-                          f"(allowed: --in-process; the SocketCAN gateway is tests/test_faults.py's vcan test)")
+    """Plant and ECU as two OS processes on the scenario's bus (same python executable).  With
+    ``faults:`` the ECU is on the next channel (vcan0 -> vcan1, ``faults.ecu_channel``), the
+    fault gateway runs in this process between the two, and a ``restart`` fault kills a node
+    with SIGKILL at its start_s and starts a new process at its end_s (0: killed for good)."""
+    from .faults import Gateway, RestartFault, ecu_channel
+
     if scn.rig.interface == "virtual":
         raise ConfigError(f"{scn.source}: rig.interface: virtual connects threads of one process only "
                           f"(allowed: socketcan or a real CAN interface for two processes, or --in-process)")
+    faults = scn.faults
+    restarts = sorted((f for f in faults if isinstance(f, RestartFault)), key=lambda f: f.start_s)
+    ecu_rig = replace(scn.rig, channel=ecu_channel(scn.rig.channel, scn.rig.interface)) if faults else scn.rig
     py, env = sys.executable, _python_env()
     ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
     plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
+    if faults:
+        ecu_cmd += ["--channel", ecu_rig.channel]
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]
@@ -291,10 +298,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
                                        stdout=logs[name], stderr=subprocess.STDOUT)
         return procs[name]
 
-    recorder = _Recorder(scn.rig, out)
-    interrupted = False
-    try:
-        ecu = start("ecu", ecu_cmd)
+    def wait_ready(ecu):
         end = time.monotonic() + READY_TIMEOUT_S
         while not (out / "ecu.ready").exists():          # the ECU touches it after its first ECU_STATUS
             if ecu.poll() is not None:
@@ -302,32 +306,91 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
             if time.monotonic() > end:
                 raise NodeFailed("ecu", None, f"not on the bus within {READY_TIMEOUT_S:.0f} s")
             time.sleep(0.05)
-        plant = start("plant", plant_cmd)
+
+    def with_out(cmd, folder: Path):
+        folder.mkdir(parents=True, exist_ok=True)
+        return [str(folder) if c == str(out) else c for c in cmd]
+
+    recorder = _Recorder(scn.rig, out)
+    gateway = None
+    killed: dict[str, int] = {}
+    done: list[dict] = []
+    interrupted = False
+    try:
+        if faults:
+            gateway = Gateway(open_bus(scn.rig), open_bus(ecu_rig), faults, realtime_factor=scn.rig.realtime_factor,
+                              command_period_s=scn.command_period_s, out_dir=out).start()
+        first = {n: (with_out(c, out / f"{n}.0") if any(r.node == n for r in restarts) else c)
+                 for n, c in (("ecu", ecu_cmd), ("plant", plant_cmd))}
+        if first["ecu"] is not ecu_cmd:
+            (out / "ecu.0" / "ecu.ready").unlink(missing_ok=True)
+        ecu = start("ecu", first["ecu"])
+        ready_dir = out / "ecu.0" if first["ecu"] is not ecu_cmd else out
+        end = time.monotonic() + READY_TIMEOUT_S
+        while not (ready_dir / "ecu.ready").exists():
+            if ecu.poll() is not None:
+                raise NodeFailed("ecu", ecu.returncode, _log_tail(out, "ecu"))
+            if time.monotonic() > end:
+                raise NodeFailed("ecu", None, f"not on the bus within {READY_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
+        start("plant", first["plant"])
         duration = scn.drive_cycle().duration_s if not scn.duration_s else scn.duration_s
         bar = Progress(int(max(duration, 1)), f"HIL {scn.name} (2 processes)", enabled=progress)
         try:
-            while plant.poll() is None:
-                time.sleep(0.5)
+            while True:
+                plant = procs["plant"]
+                if plant.poll() is not None and not (restarts and restarts[0].node == "plant" and "plant" in killed):
+                    break
+                time.sleep(0.5 if not restarts else 0.02)
                 bar.update(int(_last_time_s(out / "plant.csv")) - bar.n)
                 recorder.notifier.check()
-                if procs["ecu"].poll() is not None:
+                if procs["ecu"].poll() is not None and "ecu" not in killed:
                     break
+                if restarts and gateway is not None:
+                    r, t = restarts[0], gateway.plant_time_s()
+                    if r.node not in killed and t >= r.start_s:
+                        procs[r.node].kill()                     # SIGKILL: no handler runs
+                        procs[r.node].wait()
+                        killed[r.node] = procs[r.node].returncode
+                        done.append({"node": r.node, "killed_s": t})
+                        if not r.end_s:
+                            restarts.pop(0)
+                            if r.node == "plant":
+                                break
+                    elif r.node in killed and r.end_s and t >= r.end_s:
+                        restarts.pop(0)
+                        del killed[r.node]
+                        if r.node == "ecu":
+                            (out / "ecu.ready").unlink(missing_ok=True)
+                            wait_ready(start("ecu", ecu_cmd))
+                        else:
+                            start("plant", plant_cmd)
+                        done[-1]["started_s"] = t
         except KeyboardInterrupt:
             interrupted = True
         finally:
             bar.close()
     finally:
         rcs = {name: _stop(procs.get(name)) for name in ("plant", "ecu")}
+        if gateway:
+            gateway.stop()
+            for b in gateway.buses.values():
+                b.shutdown()
         recorder.close()
         for fh in logs.values():
             fh.close()
     if interrupted:
         raise KeyboardInterrupt
     for name in ("plant", "ecu"):
-        if rcs[name] not in (0, None):
+        if rcs[name] not in (0, None) and not any(d["node"] == name and "started_s" not in d for d in done):
             raise NodeFailed(name, rcs[name], _log_tail(out, name))
-    return {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
-            "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
+    run = {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
+           "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
+    if gateway:
+        run["faults"] = {"ecu_bus": f"{ecu_rig.interface}:{ecu_rig.channel}", "injected": dict(gateway.counts),
+                         "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
+                         "restarts": done}
+    return run
 
 
 # ------------------------------------------------------------------ records and report

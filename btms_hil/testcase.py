@@ -217,14 +217,14 @@ class CaseResult:
     run: dict = field(default_factory=dict)
 
 
-def run_case(case: TestCase, scn, out: Path, *, progress: bool = False) -> CaseResult:
+def run_case(case: TestCase, scn, out: Path, *, progress: bool = False, processes: bool = False) -> CaseResult:
     from .hil import record_hil, report_hil
     from .runfolder import RunFolder
 
     w0 = time.monotonic()
     bounds = case.bounds()
     with RunFolder(out, force=True) as folder:
-        run = record_hil(scn, folder.path, in_process=True, progress=progress)
+        run = record_hil(scn, folder.path, in_process=not processes, progress=progress)
         if "mil_hil_max_temp_diff_k" in bounds:
             report_hil(scn, folder.path, progress=progress)
         m = metrics(scn, folder.path, run)
@@ -280,6 +280,9 @@ def main(argv=None, prog: str = "btms test") -> int:
     ap.add_argument("--realtime-factor", type=float, metavar="K", help="override rig.realtime_factor of every case")
     ap.add_argument("--duration", type=float, metavar="S", help="override duration_s of every case")
     ap.add_argument("-k", metavar="NAME", action="append", help="only cases whose name contains NAME")
+    ap.add_argument("--processes", action="store_true",
+                    help="plant and ECU as two processes on the scenario's SocketCAN bus, the gateway to the next "
+                         "channel (vcan0 <-> vcan1); default in-process")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     paths = [Path(c) for c in args.cases] + (packaged_cases() if args.suite else [])
@@ -312,7 +315,7 @@ def main(argv=None, prog: str = "btms test") -> int:
     load0 = os.getloadavg()[0]
     for case, scn in loaded:
         try:
-            r = run_case(case, scn, top / case.name, progress=not args.quiet)
+            r = run_case(case, scn, top / case.name, progress=not args.quiet, processes=args.processes)
         except BtmsError as exc:
             r = CaseResult(case.name, case.description, False, {}, [("run", "completes", math.nan, False)],
                            error=str(exc))
@@ -320,8 +323,9 @@ def main(argv=None, prog: str = "btms test") -> int:
         print(f"{prog}: {r.name}: {'PASS' if r.passed else 'FAIL'} ({r.wall_s:.1f} s) "
               + "; ".join(f"{k} = {_fmt(v)} ({b})" for k, b, v, ok in r.checks), file=sys.stderr, flush=True)
     rtf = {s.rig.realtime_factor for _, s in loaded}
-    header = (f"In-process rig (plant and ECU threads on python-can `virtual`, the fault gateway between "
-              f"them), real-time factor {', '.join(f'{x:g}' for x in sorted(rtf))}; host load "
+    header = (("Two processes on SocketCAN (the fault gateway between vcan0 and vcan1)" if args.processes else
+               "In-process rig (plant and ECU threads on python-can `virtual`, the fault gateway between them)")
+              + f", real-time factor {', '.join(f'{x:g}' for x in sorted(rtf))}; host load "
               f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs).  "
               f"Command: `{prog} {' '.join(argv if argv is not None else sys.argv[1:])}`.")
     write_junit(results, top / "junit.xml")

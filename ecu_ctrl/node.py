@@ -516,6 +516,8 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     ap.add_argument("--trip-prediction", metavar="CSV",
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
     add_rt_priority(ap)
+    ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
+                                      "other side, e.g. vcan1)")
     ap.add_argument("--out", required=True,
                     help="folder for ecu.csv, ecu_summary.json and ecu.ready (written once the ECU is on the bus)")
     args = ap.parse_args(argv)
@@ -523,6 +525,10 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     install_stop_handlers(stop)
     try:
         scn = load_scenario_file(args.scenario)
+        if args.channel:
+            from dataclasses import replace
+
+            scn = replace(scn, rig=replace(scn.rig, channel=args.channel))
         app = build_application(scn, args.trip_prediction)
         bus = open_bus(scn.rig, node="ECU")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:

@@ -387,11 +387,17 @@ def main(argv=None, prog: str = "btms plant") -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", required=True, help="folder for plant.csv and plant_summary.json")
     add_rt_priority(ap)
+    ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
+                                      "other side, e.g. vcan1)")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)
     try:
         scn = load_scenario_file(args.scenario)
+        if args.channel:
+            from dataclasses import replace
+
+            scn = replace(scn, rig=replace(scn.rig, channel=args.channel))
         plant_config(scn)                    # the plant's section, before the bus is touched
         bus = open_bus(scn.rig, node="PLANT")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:

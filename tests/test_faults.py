@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"kind": "loss", "start_s": 10, "end_s": 5}, "faults[0]: end_s: 5 is not after start_s = 10"),
     ({"kind": "stuck", "message": "PLANT_MEASURMENTS"}, "'PLANT_MEASURMENTS' is not a DBC message"),
     ({"kind": "sensor", "signal": "SOC"}, "faults[0].signal: 'SOC' is not allowed (allowed: ModuleTemp"),
-    ({"kind": "restart", "node": "ecu", "start_s": 3}, "end_s: required for a restart"),
+    ({"kind": "restart", "node": "pc", "start_s": 3}, "faults[0].node: 'pc' is not allowed (allowed: ecu | plant)"),
     ({"kind": "loss", "probabilty": 0.1}, "did you mean 'probability'?"),
 ])
 def test_a_bad_fault_is_one_line_naming_the_key(item, problem):
@@ -251,3 +251,55 @@ def test_ecu_process_writes_its_summary_on_sigterm(tmp_path):
     assert proc.wait(30) == 0
     summary = json.loads((out / "ecu_summary.json").read_text())
     assert summary["steps"] == 0 and "receive" in summary and summary["wall_s"] > 0
+
+
+# ------------------------------------------------------------------ SocketCAN (VM): kill -9
+
+def _bus_log(path: Path, name: str) -> list[dict]:
+    from dbc import load_database
+
+    msg = load_database().get_message_by_name(name)
+    return [msg.decode(m.data) for m in can.LogReader(str(path)) if m.arbitration_id == msg.frame_id]
+
+
+@pytest.mark.vcan
+def test_vcan_kill_9_and_restart_of_the_ecu_process_through_the_gateway(tmp_path):
+    """Two processes, plant on vcan0, ECU on vcan1, the gateway between them (no other fault): the
+    ECU process is killed with SIGKILL at 8 s and a new one started at 14 s.  The plant goes safe
+    within 3 command periods, accepts the new ECU's first command (INITIAL after the timeout), and
+    the killed ECU's ecu.csv lost at most one sample against the bus log."""
+    from btms_hil.hil import record_hil
+    from btms_hil.testcase import metrics
+    from btms_hil.scenario import load_scenario
+
+    scn = load_scenario("us06_hot_rule_based").replace(
+        duration_s=24.0, faults=[{"kind": "restart", "node": "ecu", "start_s": 8.0, "end_s": 14.0}])
+    out = tmp_path / "run"
+    out.mkdir()
+    run = record_hil(scn, out, progress=False)
+    m = metrics(scn, out, run)
+    assert m["restart_first_frame_accepted"] == 1 and m["cmd_rejects"] == 0
+    assert m["safe_within_cycles"] <= 3.2
+    steps = [int(v["ControlStep"]) for v in _bus_log(out / "bus.log", "ECU_FAN_COMMAND")]
+    before = [k for k in steps if k * scn.command_period_s < 8.0 + 1.0]
+    rows = (out / "ecu.0" / "ecu.csv").read_text().splitlines()
+    assert int(rows[-1].split(",")[0]) >= max(before) - 1
+
+
+@pytest.mark.vcan
+def test_vcan_kill_9_of_the_plant_loses_at_most_one_plant_sample(tmp_path):
+    """The plant process killed with SIGKILL at 10 s: plant.csv holds every sample up to the last
+    PLANT_STATUS on the bus but at most one (rows are written with one os.write each)."""
+    from btms_hil.hil import record_hil
+    from btms_hil.scenario import load_scenario
+
+    scn = load_scenario("us06_hot_rule_based").replace(
+        duration_s=30.0, faults=[{"kind": "restart", "node": "plant", "start_s": 10.0}])
+    out = tmp_path / "run"
+    out.mkdir()
+    record_hil(scn, out, progress=False)
+    last_bus = max(float(v["PlantTime"]) for v in _bus_log(out / "bus.log", "PLANT_STATUS"))
+    rows = (out / "plant.0" / "plant.csv").read_text().splitlines()
+    last_row = float(rows[-1].split(",")[0])
+    assert 9.5 < last_bus < 12.0
+    assert last_row >= last_bus - 0.1 - 1e-6
