@@ -4,9 +4,10 @@
 
 :class:`EcuNode` receives the plant's frames (dbc.MessageMonitor on a python-can
 Notifier; bus timestamps), and runs the configured controller once per controller
-sample, ALIGNED TO PLANT TIME: sample k runs on the first valid PLANT_STATUS whose
-PlantTime >= k * sample_s, with the measurement of that plant period (the plant sends
-PLANT_STATUS last in a period), so HIL samples line up with the MIL runner's.  Per
+sample, ALIGNED TO PLANT TIME, by the sampling rule of docs/contract.md: sample k belongs to
+the first accepted PLANT_STATUS with PlantTime >= k * sample_s and is taken once every other
+required message has a frame received since the previous PLANT_STATUS (whatever the frame
+order), or at the end of the period with the latest frames still within their timeout.  Per
 step it sends ECU_FAN_COMMAND, then ECU_STATUS and ECU_DIAG, and records one CSV row.
 
 What is measured (all wall seconds):
@@ -29,13 +30,15 @@ What the ECU decides in a sample (preview, controller, fallback policy, clamping
 :class:`ecu_ctrl.application.EcuApplication`, the same object MIL steps; this module is
 only the transport around it.
 
-Safety: a plant frame with a bad CRC, a skipping or stalled counter or an
-out-of-range value is rejected and counted (MeasRejectCount).  If a required message
-(``required_messages``: PLANT_MEASUREMENTS, and PLANT_BATTERY for the EV) had no valid frame
-younger than 3 cycle times at the sample instant (the bus timestamp of the triggering
-PLANT_STATUS), the step does not use them: MeasTimeoutActive is reported and NO command is
-sent, so the plant falls back to its safe fan after its command timeout.  While no plant
-frames arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  The
+Safety: a plant frame with a bad CRC, a counter out of the E2E window or an out-of-range value
+is rejected and counted (MeasRejectCount).  If a required message (``required_messages``:
+PLANT_MEASUREMENTS, and PLANT_BATTERY for the EV) had no valid frame younger than 3 cycle times
+when the sample completed, or is in a sequence conflict, the sample is DEGRADED: the ECU still
+commands, conservatively (``EcuApplication.degraded``: the thermostat's v_max, EV heater off),
+ControllerMode FALLBACK, MeasTimeoutActive = 1, logged on entry and exit (ecu_events.csv).
+Timeouts are supervised continuously (every accepted frame and every loop pass), and
+PLANT_STATUS.FanVelocityApplied is compared with the last command (``check_applied``).  While no
+plant frames arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  The
 Notifier's receive thread is checked every cycle: if it died, the node stops with RigError.
 
 The ECU never imports plant_sim: the perfect preview comes from the trip-prediction

@@ -303,3 +303,19 @@ def test_vcan_kill_9_of_the_plant_loses_at_most_one_plant_sample(tmp_path):
     last_row = float(rows[-1].split(",")[0])
     assert 9.5 < last_bus < 12.0
     assert last_row >= last_bus - 0.1 - 1e-6
+
+
+def test_contract_doc_and_dbc_state_the_degraded_mode_and_the_sampling_rule():
+    """Drift: the degraded-mode command the docs name is the one EcuApplication.degraded gives."""
+    from dbc import DEFAULT_DBC_PATH
+    from ecu_ctrl.application import EcuApplication
+    from ecu_ctrl.registry import ControllerSpec, RuleBasedConfig
+
+    doc = (ROOT / "docs" / "contract.md").read_text()
+    dbc_text = DEFAULT_DBC_PATH.read_text()
+    v_max = RuleBasedConfig().v_max_mps
+    assert f"v_max, default {v_max:g} m/s" in doc and f"thermostat v_max, default {v_max:g} m/s" in dbc_text
+    app = EcuApplication.from_spec(ControllerSpec("rule_based", RuleBasedConfig()))
+    out = app.degraded(12.0, "PLANT_MEASUREMENTS timeout")
+    assert (out.fan_velocity_mps, out.tempering_power_w, out.mode, out.fallback) == (v_max, 0.0, "FALLBACK", True)
+    assert "## The ECU's sampling rule" in doc and "Sampling rule: sample k belongs" in dbc_text
