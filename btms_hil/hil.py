@@ -185,7 +185,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
                     ecu_stop.set()                       # the ECU "dies": no frame after this instant
                     ecu_th.join(STOP_TIMEOUT_S)
                     buses[1].shutdown()                  # and its socket with it: nothing queues meanwhile
-                    restarts_done.append({"stopped_s": t})
+                    restarts_done.append({"node": "ecu", "stopped_s": t})
                 elif restart_plan and not ecu_th.is_alive() and t >= restart_plan[0].end_s:
                     r = restart_plan.pop(0)
                     ecu_stop = threading.Event()
@@ -352,7 +352,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
                         procs[r.node].kill()                     # SIGKILL: no handler runs
                         procs[r.node].wait()
                         killed[r.node] = procs[r.node].returncode
-                        done.append({"node": r.node, "killed_s": t})
+                        done.append({"node": r.node, "stopped_s": t})
                         if not r.end_s:
                             restarts.pop(0)
                             if r.node == "plant":
@@ -625,6 +625,16 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
           + (f" (first {scn.duration_s:g} s)" if scn.duration_s else "") + f", bus {run['bus']}.", ""]
     if run.get("commands"):
         md += ["Processes:", "", "```", *run["commands"], "```", ""]
+    if run.get("faults"):
+        fl = run["faults"]
+        md += ["## Faults injected", "",
+               f"The fault insertion unit's gateway between the plant ({run['bus']}) and the ECU "
+               f"({fl['ecu_bus']}); every injected fault with its time is in faults.csv.", "",
+               "| kind | frames/actions |", "|---|---|",
+               *[f"| {k} | {v} |" for k, v in sorted(fl["injected"].items())],
+               *[f"| restart of the {r['node']} | stopped at {r['stopped_s']:.2f} s"
+                 + (f", started at {r['started_s']:.2f} s" if "started_s" in r else "") + " |"
+                 for r in fl.get("restarts", [])], ""]
     md += ["## MIL vs HIL", "", "```", table, "```", "", diff + ".", "",
            "![MIL vs HIL](mil_vs_hil.png)", "", "## Rig timing", "",
            "| quantity | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in timing], "",

@@ -272,7 +272,44 @@ def write_markdown(results: list[CaseResult], path: Path, header: str) -> Path:
     return path
 
 
+README_BEGIN, README_END = "<!-- faults:begin -->", "<!-- faults:end -->"
+README_COLUMNS = (("safe_fan_s", "safe fan [s]"), ("cmd_rejects", "cmd rejects"), ("meas_rejects", "meas rejects"),
+                  ("meas_repeats", "meas repeats"), ("frames_lost", "frames lost"), ("ecu_overruns", "ECU overruns"),
+                  ("degraded_samples", "degraded samples"), ("command_availability", "cmd availability"),
+                  ("conflict_detect_s", "conflict flagged after [s]"),
+                  ("restart_first_frame_accepted", "restart: 1st frame accepted"))
+
+
+def readme_section(results: dict, source: str) -> str:
+    """The README's fault-suite section, generated from a results.json (``btms test`` output)."""
+    head = "| case | verdict | " + " | ".join(h for _, h in README_COLUMNS) + " |"
+    rows = [head, "|" + "---|" * (len(README_COLUMNS) + 2)]
+    for c in results["cases"]:
+        m = c["metrics"]
+        rows.append(f"| {c['name']} | {'PASS' if c['passed'] else 'FAIL'} | "
+                    + " | ".join(_fmt(m.get(k)) for k, _ in README_COLUMNS) + " |")
+    return "\n".join([README_BEGIN, "## Fault insertion and verdicts", "",
+                      f"The packaged fault suite (`btms_hil/testcases/*.yaml`, a hot 120 s US06 window), each case "
+                      f"with its verdict; generated from `{source}` by `python -m btms_hil.testcase --readme {source}`. "
+                      + results["header"], "", *rows, "", README_END])
+
+
+def update_readme(results_path: Path, readme: Path) -> None:
+    text = readme.read_text()
+    section = readme_section(json.loads(results_path.read_text()), str(results_path))
+    if README_BEGIN in text:
+        a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+        text = text[:a] + section + text[b:]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    readme.write_text(text)
+
+
 def main(argv=None, prog: str = "btms test") -> int:
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    if argv_list[:1] == ["--readme"] and len(argv_list) == 2:
+        update_readme(Path(argv_list[1]), Path(__file__).resolve().parents[1] / "README.md")
+        return 0
     ap = ArgumentParser(prog=prog, description="Run test cases (scenario + faults + assertions) with verdicts.")
     ap.add_argument("cases", nargs="*", help="case YAML files")
     ap.add_argument("--suite", action="store_true", help="the packaged fault suite (btms_hil/testcases)")

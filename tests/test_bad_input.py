@@ -47,6 +47,7 @@ CORPUS = {
     "latin1": ("name: caf\xe9\n".encode("latin-1"), "not UTF-8 text"),
     "huge": ("name: x\n" + "# padding\n" * 200_000, "larger than 1024 KiB"),
     "unknown_cycle": ("cycle: nowhere\n", "cycle: unknown drive cycle 'nowhere'"),
+    "fault_kind": ("faults: [{kind: lose}]\n", "faults[0].kind: 'lose' is not allowed (allowed: loss | delay"),
     "control_model_missing": ("control_model: no_such_model\n", "control_model: 'no_such_model' is not a packaged "
                                                                 "control model"),
 }
