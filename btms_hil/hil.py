@@ -122,6 +122,20 @@ class _Recorder:
         self.bus.shutdown()
 
 
+def secoc_key_file(scn: Scenario, out: Path) -> str:
+    """The SecOC key file both nodes use ('' = profile off); 'generate' writes a fresh key (mode
+    0600) into the run folder -- never printed, never logged."""
+    key = scn.rig.secoc_key
+    if key == "generate":
+        from dbc.secoc import SecOcKey
+
+        path = out / "secoc.key"
+        path.unlink(missing_ok=True)
+        SecOcKey.generate(path)
+        return str(path)
+    return str(scn.resolve(key)) if key else ""
+
+
 # ------------------------------------------------------------------ in-process
 
 def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
@@ -130,8 +144,8 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     (vcan0: the logs carry the real channel name), plus the bus recorder.  With ``faults:`` the
     ECU is on its own channel (``vcan0.ecu``) and the fault insertion unit's gateway forwards
     between the two (btms_hil.faults); the recorder records the plant's side."""
-    from ecu_ctrl.node import EcuNode, build_application
-    from plant_sim.node import build_node
+    from ecu_ctrl.node import EcuNode, build_application, secoc_signer
+    from plant_sim.node import build_node, secoc_verifier
 
     from .faults import Gateway, RestartFault, ecu_channel
 
@@ -144,10 +158,13 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
     ecu_rig = replace(rig, channel=ecu_channel(rig.channel, "virtual")) if faults else rig
     f = replace(scn.file, rig=rig)
 
+    key_file = secoc_key_file(scn, out)
+
     def make_ecu(bus, out_dir):
         return EcuNode(bus, build_application(f, trip_csv), platform=scn.platform,
                        realtime_factor=rig.realtime_factor, timeout_cycles=rig.command_timeout_cycles,
-                       out_dir=out_dir, keep_rows=False, rt_priority=_ecu_priority(rt_priority))
+                       out_dir=out_dir, keep_rows=False, rt_priority=_ecu_priority(rt_priority),
+                       signer=secoc_signer(key_file))
 
     recorder = _Recorder(rig, out)
     buses = [open_bus(rig, node="PLANT"), open_bus(ecu_rig, node="ECU")]
@@ -159,7 +176,8 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
                           command_period_s=scn.command_period_s, out_dir=out).start()
     restart_plan = sorted(restarts, key=lambda r: r.start_s)
     ecu = make_ecu(buses[1], out / "ecu.0" if restart_plan else out)
-    plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority)
+    plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority,
+                       verifier=secoc_verifier(key_file))
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)   # the plant thread must get the GIL within a fraction of its step
@@ -218,7 +236,7 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
             raise th.error
     if interrupted:
         raise KeyboardInterrupt
-    run = {"mode": "in-process", "bus": f"virtual:{rig.channel}"}
+    run = {"mode": "in-process", "bus": f"virtual:{rig.channel}", "secoc": bool(key_file)}
     if gateway:
         run["faults"] = {"ecu_bus": f"virtual:{ecu_rig.channel}", "injected": dict(gateway.counts),
                          "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
@@ -286,6 +304,10 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
     if faults:
         ecu_cmd += ["--channel", ecu_rig.channel]
+    key_file = secoc_key_file(scn, out)
+    if key_file:
+        ecu_cmd += ["--secoc-key", key_file]
+        plant_cmd += ["--secoc-key", key_file]
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]

@@ -8,7 +8,7 @@ A case file::
     name: loss_20pct
     description: 20 % of the frames lost each way
     scenario: us06_hot_rule_based       # packaged name, or a path relative to the case file
-    changes: {duration_s: 120}          # top-level scenario keys replaced (validated again)
+    changes: {duration_s: 120}          # top-level scenario keys replaced, a section's keys merged
     faults: [{kind: loss, probability: 0.2}]      # btms_hil.faults
     expect:                             # metric: {min: .., max: ..} (either end may be left out)
       safe_fan_s: {max: 5}
@@ -57,6 +57,7 @@ METRICS = {
     "fan_mismatch_samples": "ECU samples whose FanVelocityApplied differed from the command",
     "cmd_conflicts": "sequence conflicts on ECU_FAN_COMMAND at the plant",
     "conflict_detect_s": "from the first spoofed frame to the plant's conflict flag [s, bus time x real-time factor]",
+    "foreign_command_s": "plant time applying a command the ECU did not send (a spoofed one) [s]",
     "restart_first_frame_accepted": "1 if the plant applied the restarted ECU's first command",
     "mil_hil_max_temp_diff_k": "max |T_HIL - T_MIL| on the controller's sample grid [K]",
 }
@@ -122,7 +123,10 @@ def load_case(path: str | Path):
         scn_path = SCN_DIR / f"{case.scenario}.yaml"
     try:
         scn = load_scenario(scn_path)
-        scn = scn.replace(**dict(case.changes, faults=list(case.faults), name=case.name))
+        base = scn.mapping()
+        changes = {k: (dict(base[k], **v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v)
+                   for k, v in case.changes.items()}          # a section's keys merge into the base's
+        scn = scn.replace(**dict(changes, faults=list(case.faults), name=case.name))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return case, scn
@@ -180,6 +184,13 @@ def metrics(scn, out: Path, run: dict) -> dict:
         first_spoof = _first_fault_time(out, "spoof")
         m["conflict_detect_s"] = ((fc - first_spoof) * scn.rig.realtime_factor
                                   if fc is not None and first_spoof is not None else math.inf)
+    e = read_csv(out / "ecu.csv") if (out / "ecu.csv").exists() else {}
+    if e.get("step") is not None and e["step"].size:
+        ecu_fan = dict(zip(e["step"].astype(int).tolist(), e["fan_velocity_mps"].tolist()))
+        cs = p["cmd_step"]
+        foreign = [(not safe[i]) and cs[i] >= 0 and int(cs[i]) in ecu_fan
+                   and abs(p["fan_velocity_mps"][i] - ecu_fan[int(cs[i])]) > 0.05 for i in range(t.size - 1)]
+        m["foreign_command_s"] = float(sum(foreign) * ROW_S)
     restarts = run.get("faults", {}).get("restarts", [])
     if any(isinstance(f, RestartFault) for f in faults) and restarts and "started_s" in restarts[-1]:
         e = read_csv(out / "ecu.csv")

@@ -55,6 +55,8 @@ class RigConfig:
     receive_buffer_bytes: int = spec(1 << 20, range=(4096, 1 << 30),
                                      doc="socket receive buffer of a node's bus (SocketCAN; the kernel "
                                          "doubles it, without root caps it at net.core.rmem_max)")
+    secoc_key: str = spec("", doc="authenticated command profile (dbc.secoc): a key file of mode 0600, "
+                                  "'generate' = a fresh key in the run folder, '' = off")
     command_period_s: float | None = spec(None, range=(0.0, MAX_COMMAND_PERIOD_S), open_range=(True, False),
                                           doc="ECU_FAN_COMMAND period = the controller's sample time "
                                               "(default: phev 1 s, ev 40 s)")

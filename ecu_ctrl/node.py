@@ -102,6 +102,19 @@ def build_application(scn: ScenarioFile, trip_csv: str | Path | None, db=None) -
     return EcuApplication.from_spec(spec, params, trip, db=db)
 
 
+def secoc_signer(key_file: str, scn: ScenarioFile | None = None, db=None):
+    """The authenticated-command signer of a key file ('' = profile off)."""
+    if not key_file:
+        return None
+    if key_file == "generate":
+        raise ConfigError("rig.secoc_key: 'generate' is resolved by the launcher (btms hil); a node alone needs "
+                          "--secoc-key FILE (allowed: a key file of mode 0600)")
+    from dbc.secoc import SecOcKey, SecOcSigner
+
+    path = scn.resolve(key_file) if scn is not None else Path(key_file)
+    return SecOcSigner(SecOcKey.from_file(path), db)
+
+
 # ------------------------------------------------------------------------- records
 
 @dataclass
@@ -261,7 +274,7 @@ class EcuNode:
                  realtime_factor: float = 1.0, timeout_cycles: float = 3.0,
                  out_dir: str | Path | None = None, clock=time.time, db=None, keep_rows: bool = True,
                  on_ready=None, rt_priority: int = 0, echo_events: bool = True,
-                 fan_tolerance_mps: float = 0.1):
+                 fan_tolerance_mps: float = 0.1, signer=None):
         self.bus, self.app = bus, app
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -282,6 +295,7 @@ class EcuNode:
         self._mismatch_active = False
         self._degraded_reason = ""
         self.fan_tolerance_mps = fan_tolerance_mps
+        self.signer = signer                     # dbc.secoc.SecOcSigner: the MAC frame after each command
         self._receiver = _Receiver(self, self.db.get_message_by_name(TRIGGER).frame_id, self.sample_s,
                                    self.required)
         self.keep_rows = keep_rows
@@ -295,10 +309,12 @@ class EcuNode:
         self._last_status_wall = -math.inf
 
     # -- frames
-    def _send(self, name: str, **signals) -> bool:
+    def _send(self, name: str, *, sample_index: int | None = None, **signals) -> bool:
         frame = self.packer.pack(name, **signals)
         try:
             self.bus.send(frame.to_message())
+            if self.signer is not None and sample_index is not None:
+                self.bus.send(self.signer.authenticate(frame, sample_index).to_message())
         except can.CanError:
             self.stats.send_errors += 1
             return False
@@ -467,7 +483,7 @@ class EcuNode:
             st.degraded_steps += 1
             st.degraded_reasons[reason] = st.degraded_reasons.get(reason, 0) + 1
             out = self.app.degraded(plant_time_s, reason)
-        sent = self._send("ECU_FAN_COMMAND", FanVelocityCmd=out.fan_velocity_mps,
+        sent = self._send("ECU_FAN_COMMAND", sample_index=k, FanVelocityCmd=out.fan_velocity_mps,
                           TemperingPowerCmd=out.tempering_power_w, ControllerMode=out.mode, ControlStep=k % 65536)
         t_sent = self.clock()
         round_trip = t_sent - stamp
@@ -519,6 +535,8 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     ap.add_argument("--trip-prediction", metavar="CSV",
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
     add_rt_priority(ap)
+    ap.add_argument("--secoc-key", metavar="FILE", help="authenticate every command (dbc.secoc) with this key "
+                                                        "file (mode 0600; overrides rig.secoc_key)")
     ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
                                       "other side, e.g. vcan1)")
     ap.add_argument("--out", required=True,
@@ -533,6 +551,7 @@ def main(argv=None, prog: str = "btms ecu") -> int:
 
             scn = replace(scn, rig=replace(scn.rig, channel=args.channel))
         app = build_application(scn, args.trip_prediction)
+        signer = secoc_signer(args.secoc_key or scn.rig.secoc_key, scn)
         bus = open_bus(scn.rig, node="ECU")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
@@ -544,7 +563,7 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     try:
         node = EcuNode(bus, app, platform=scn.platform, realtime_factor=scn.rig.realtime_factor,
                        timeout_cycles=scn.rig.command_timeout_cycles, out_dir=out, keep_rows=False,
-                       rt_priority=args.rt_priority, on_ready=ready_file.touch)
+                       rt_priority=args.rt_priority, on_ready=ready_file.touch, signer=signer)
         print(f"{prog}: {app.name} every {node.sample_s:g} s on {scn.rig.interface}:{scn.rig.channel} at "
               f"{node.rtf:g}x real time", file=sys.stderr, flush=True)
         try:

@@ -117,7 +117,7 @@ class PlantNode:
                  realtime_factor: float = 1.0, command_cycle_s: float | None = None,
                  timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
                  clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0,
-                 echo_events: bool = True):
+                 echo_events: bool = True, verifier=None):
         self.bus, self.plant, self.cfg = bus, plant, cfg
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -133,10 +133,14 @@ class PlantNode:
                                   f"allowed e.g. 0.001, 0.005, 0.01, 0.02, 0.025, 0.05, 0.1")
             self._cycles_us[name] = cyc_us
         self.command_cycle_s = float(command_cycle_s or cycle_time_s(COMMAND, self.db))
-        ecu_cycles = {n: self.command_cycle_s for n in ("ECU_FAN_COMMAND", "ECU_STATUS", "ECU_DIAG")}
+        ecu_cycles = {n: self.command_cycle_s for n in ("ECU_FAN_COMMAND", "ECU_STATUS", "ECU_DIAG",
+                                                        "ECU_FAN_COMMAND_MAC")
+                      if any(n == m.name and "PLANT" in m.receivers for m in self.db.messages)}
         self.monitor = MessageMonitor("PLANT", self.db, realtime_factor=self.rtf, cycle_times_s=ecu_cycles,
                                       timeout_cycles=timeout_cycles)
         self.packer = Packer("PLANT", self.db)
+        self.verifier = verifier             # dbc.secoc.SecOcVerifier: apply only authenticated commands
+        self._cmd_msg = self.db.get_message_by_name(COMMAND)
         end = plant.duration_s if not duration_s else min(plant.duration_s, duration_s)
         self.n_steps = int(round(end / self.step_s))
         self.clock, self.sleep = clock, sleep
@@ -228,7 +232,8 @@ class PlantNode:
         stop = stop_event or threading.Event()
         if self.rt_priority:
             set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
-        notifier = self._notifier = WatchedNotifier(self.bus, [self.monitor], timeout=0.05)
+        listener = self.monitor if self.verifier is None else _Authenticated(self)
+        notifier = self._notifier = WatchedNotifier(self.bus, [listener], timeout=0.05)
         writer = CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
             self._loop(stop, writer)
@@ -273,7 +278,7 @@ class PlantNode:
             self._step_clock = (t_s, now)
 
             # the command for this step: latest valid, else the safe command
-            values = self.monitor.latest(COMMAND) if self.monitor.is_valid(COMMAND, now) else None
+            values = self._command(now)
             if values is None:
                 applied, cmd_step, mode, timed_out = safe, -1, -1, True
                 st.safe_fan_steps += 1
@@ -329,6 +334,18 @@ class PlantNode:
         if writer:
             writer.write(row)
 
+    def _command(self, now: float) -> dict | None:
+        """The command to apply: the latest valid one; with the SecOC profile the latest
+        AUTHENTICATED one (its MAC frame's bus time counts for the timeout), and never while the
+        command ID is in a sequence conflict."""
+        mon = self.monitor
+        if self.verifier is None:
+            return mon.latest(COMMAND) if mon.is_valid(COMMAND, now) else None
+        auth = self.verifier.authenticated
+        if auth is None or mon.in_conflict(COMMAND, now) or now - auth[1] >= mon.timeout_s(COMMAND) - 1e-9:
+            return None
+        return self._cmd_msg.decode(auth[0], decode_choices=False, scaling=True)
+
     def plant_time_of(self, bus_time_s: float) -> float:
         """Plant time at a bus time, from the current step (the loop may lag its deadlines)."""
         t_s, now = getattr(self, "_step_clock", (0.0, self._t0))
@@ -365,9 +382,39 @@ class PlantNode:
         st.cmd_rejects = self.monitor.rejects(COMMAND)
         st.events = dict(self.events.counts)
         st.receive = receive_report(self.monitor, self.bus)
+        if self.verifier is not None:
+            st.receive["secoc"] = dict(self.verifier.counts)
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "plant_summary.json", st.__dict__)
+
+
+class _Authenticated(can.Listener):
+    """The plant's receive path with the SecOC profile: the E2E check first, then every accepted
+    command and MAC frame to the verifier (freshness judged against the plant's own sample)."""
+
+    def __init__(self, node: PlantNode):
+        self.node = node
+
+    def on_message_received(self, msg: can.Message) -> None:
+        node = self.node
+        if node.monitor.update_from_message(msg) is None:
+            return
+        t_s = getattr(node, "_step_clock", (0.0, 0.0))[0]
+        node.verifier.observe(msg.arbitration_id, bytes(msg.data), msg.timestamp,
+                              expected_freshness=int(t_s / node.command_cycle_s + 1e-6))
+
+
+def secoc_verifier(key_file: str, scn: ScenarioFile | None = None, db=None):
+    """The plant's authenticated-command verifier of a key file ('' = profile off)."""
+    if not key_file:
+        return None
+    if key_file == "generate":
+        raise ConfigError("rig.secoc_key: 'generate' is resolved by the launcher (btms hil); a node alone needs "
+                          "--secoc-key FILE (allowed: a key file of mode 0600)")
+    from dbc.secoc import SecOcKey, SecOcVerifier
+
+    return SecOcVerifier(SecOcKey.from_file(scn.resolve(key_file) if scn is not None else Path(key_file)), db)
 
 
 # ---------------------------------------------------------------------------- main
@@ -387,6 +434,8 @@ def main(argv=None, prog: str = "btms plant") -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", required=True, help="folder for plant.csv and plant_summary.json")
     add_rt_priority(ap)
+    ap.add_argument("--secoc-key", metavar="FILE", help="apply only commands authenticated (dbc.secoc) with this "
+                                                        "key file (mode 0600; overrides rig.secoc_key)")
     ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
                                       "other side, e.g. vcan1)")
     args = ap.parse_args(argv)
@@ -399,12 +448,14 @@ def main(argv=None, prog: str = "btms plant") -> int:
 
             scn = replace(scn, rig=replace(scn.rig, channel=args.channel))
         plant_config(scn)                    # the plant's section, before the bus is touched
+        verifier = secoc_verifier(args.secoc_key or scn.rig.secoc_key, scn)
         bus = open_bus(scn.rig, node="PLANT")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        node = build_node(scn, bus, out_dir=args.out, keep_rows=False, rt_priority=args.rt_priority)
+        node = build_node(scn, bus, out_dir=args.out, keep_rows=False, rt_priority=args.rt_priority,
+                          verifier=verifier)
         print(f"{prog}: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
               f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
         st = node.run(stop)

@@ -10,3 +10,4 @@ expect:
   cmd_conflicts: {min: 1}
   conflict_detect_s: {min: 0, max: 1.0}
   fan_mismatch_samples: {min: 1}
+  foreign_command_s: {min: 0.1, max: 1.0}     # the first spoofed frame, until the genuine next
