@@ -187,6 +187,9 @@ def ecu_channel(channel: str, interface: str = "virtual") -> str:
     next interface number (vcan0 -> vcan1, the VM's pair)."""
     if interface == "virtual":
         return channel + ECU_CHANNEL_SUFFIX
+    if interface == "udp_multicast":       # groups on one port are not separate buses on Linux
+        raise ConfigError("rig.interface: udp_multicast cannot give the fault gateway two separate buses "
+                          "(allowed: socketcan, e.g. vcan0 <-> vcan1, or --in-process)")
     m = re.match(r"^(.*?)(\d+)$", channel)
     if not m:
         raise ConfigError(f"rig.channel: {channel!r} has no interface number for the ECU's side of the fault "

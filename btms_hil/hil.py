@@ -285,6 +285,31 @@ def _log_tail(out: Path, name: str) -> str:
     return lines[-1] if lines else ""
 
 
+def node_scenario_file(scn: Scenario, out: Path) -> str:
+    """The scenario file the node processes read: its own file, unless the scenario was changed in
+    code (``Scenario.replace``: test cases, --bus-log, campaigns) -- then the effective scenario is
+    written to the run folder (``scenario.yaml``; relative cycle and control-model paths made
+    absolute), so both processes run exactly what the launcher validated."""
+    import yaml
+
+    from .scenario import load_scenario
+
+    try:
+        same = Path(scn.source).is_file() and load_scenario(scn.source).mapping() == scn.mapping()
+    except BtmsError:
+        same = False
+    if same:
+        return scn.source
+    data = scn.mapping()
+    for key in ("cycle", "control_model"):
+        value = data.get(key)
+        if value and scn.resolve(value).exists():
+            data[key] = str(scn.resolve(value).resolve())
+    path = out / "scenario.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return str(path)
+
+
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                   rt_priority: int = 0) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable).  With
@@ -300,8 +325,9 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     restarts = sorted((f for f in faults if isinstance(f, RestartFault)), key=lambda f: f.start_s)
     ecu_rig = replace(scn.rig, channel=ecu_channel(scn.rig.channel, scn.rig.interface)) if faults else scn.rig
     py, env = sys.executable, _python_env()
-    ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
-    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
+    source = node_scenario_file(scn, out)
+    ecu_cmd = [py, "-m", "ecu_ctrl.node", source, "--trip-prediction", str(trip_csv), "--out", str(out)]
+    plant_cmd = [py, "-m", "plant_sim.node", source, "--out", str(out)]
     if faults:
         ecu_cmd += ["--channel", ecu_rig.channel]
     key_file = secoc_key_file(scn, out)

@@ -330,3 +330,16 @@ def test_contract_doc_and_dbc_state_the_degraded_mode_and_the_sampling_rule():
     ev = EcuApplication.from_spec(ControllerSpec("ev_pid", REGISTRY["ev_pid"].config(sample_s=40.0)))
     assert ev.degraded(0.0, "PLANT_BATTERY timeout").tempering_power_w == 0.0       # EV: heater off
     assert "EV: heater off" in doc and "EV heater off" in dbc_text
+
+
+def test_readme_fault_section_is_generated_from_the_committed_suite_json():
+    """The README's numbers come from docs/faults_suite.json (``btms test --suite`` at 1x on the
+    hot 120 s US06 window); regenerate with ``python -m btms_hil.testcase --readme docs/faults_suite.json``."""
+    from btms_hil.testcase import README_BEGIN, README_END, readme_section
+
+    src = ROOT / "docs" / "faults_suite.json"
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index(README_BEGIN):readme.index(README_END) + len(README_END)]
+    assert section == readme_section(json.loads(src.read_text()), "docs/faults_suite.json")
+    cases = json.loads(src.read_text())["cases"]
+    assert {c["name"] for c in cases} == {load_case(p)[0].name for p in packaged_cases()}
