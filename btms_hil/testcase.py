@@ -62,6 +62,9 @@ METRICS = {
     "mil_hil_max_temp_diff_k": "max |T_HIL - T_MIL| on the controller's sample grid [K]",
 }
 _REJECT_KEYS = ("dlc", "crc", "range", "wrong_sequence", "conflict", "held")
+for _r in _REJECT_KEYS:                  # rejects by reason
+    METRICS[f"cmd_rejects_{_r}"] = f"command frames rejected at the plant for {_r}"
+    METRICS[f"meas_rejects_{_r}"] = f"plant frames rejected at the ECU for {_r}"
 
 
 @dataclass(frozen=True)
@@ -167,6 +170,8 @@ def metrics(scn, out: Path, run: dict) -> dict:
     erx = es.get("receive", {}).get("totals", {})
     m["cmd_rejects"] = float(sum(prx.get(k, 0) for k in _REJECT_KEYS))
     m["meas_rejects"] = float(sum(erx.get(k, 0) for k in _REJECT_KEYS))
+    for r in _REJECT_KEYS:
+        m[f"cmd_rejects_{r}"], m[f"meas_rejects_{r}"] = float(prx.get(r, 0)), float(erx.get(r, 0))
     m["cmd_repeats"], m["meas_repeats"] = float(prx.get("repeated", 0)), float(erx.get("repeated", 0))
     m["frames_lost"] = float(prx.get("lost", 0) + erx.get("lost", 0))
     m["ecu_overruns"] = float(es.get("overruns", math.nan))
