@@ -343,3 +343,17 @@ def test_readme_fault_section_is_generated_from_the_committed_suite_json():
     assert section == readme_section(json.loads(src.read_text()), "docs/faults_suite.json")
     cases = json.loads(src.read_text())["cases"]
     assert {c["name"] for c in cases} == {load_case(p)[0].name for p in packaged_cases()}
+
+
+def test_node_processes_read_the_scenario_the_launcher_validated(tmp_path):
+    """A scenario changed in code (a test case's faults and duration) reaches the node processes
+    through a file in the run folder that loads to the same scenario; an unchanged one is its file."""
+    from btms_hil.hil import node_scenario_file
+    from btms_hil.scenario import load_scenario
+
+    base = load_scenario("us06_hot_rule_based")
+    assert node_scenario_file(base, tmp_path) == base.source and not (tmp_path / "scenario.yaml").exists()
+    changed = base.replace(duration_s=30.0, faults=[{"kind": "loss", "probability": 0.1}])
+    path = node_scenario_file(changed, tmp_path)
+    assert path == str(tmp_path / "scenario.yaml")
+    assert load_scenario(path).mapping() == changed.mapping()
