@@ -27,7 +27,7 @@ import pytest
 from btms_hil.faults import Gateway, parse_faults
 from btms_hil import testcase
 from btms_hil.testcase import load_case, packaged_cases
-from btms_schema import ConfigError
+from btms_schema import ConfigError, RigError
 from dbc import MessageMonitor, Packer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -303,7 +303,12 @@ def test_vcan_kill_9_of_the_plant_loses_at_most_one_plant_sample(tmp_path):
                        faults=[{"kind": "restart", "node": "plant", "start_s": 10.0}])
     out = tmp_path / "run"
     out.mkdir()
-    record_hil(scn, out, progress=False)
+    try:
+        record_hil(scn, out, progress=False)
+    except RigError:                 # re-raised; the node logs are the diagnosis
+        for log in ("ecu.log", "plant.log"):
+            print(f"--- {log}\n" + (out / log).read_text()[-6000:])
+        raise
     last_bus = max(float(v["PlantTime"]) for v in _bus_log(out / "bus.log", "PLANT_STATUS"))
     rows = (out / "plant.0" / "plant.csv").read_text().splitlines()
     last_row = float(rows[-1].split(",")[0])
