@@ -293,6 +293,7 @@ README_COLUMNS = (("safe_fan_s", "safe fan [s]"), ("cmd_rejects", "cmd rejects")
                   ("meas_repeats", "meas repeats"), ("frames_lost", "frames lost"), ("ecu_overruns", "ECU overruns"),
                   ("degraded_samples", "degraded samples"), ("command_availability", "cmd availability"),
                   ("conflict_detect_s", "conflict flagged after [s]"),
+                  ("foreign_command_s", "spoofed cmd applied [s]"),
                   ("restart_first_frame_accepted", "restart: 1st frame accepted"))
 
 
