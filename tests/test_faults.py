@@ -362,3 +362,39 @@ def test_node_processes_read_the_scenario_the_launcher_validated(tmp_path):
     path = node_scenario_file(changed, tmp_path)
     assert path == str(tmp_path / "scenario.yaml")
     assert load_scenario(path).mapping() == changed.mapping()
+
+
+def test_ecu_flags_a_plant_time_outside_the_trip_prediction():
+    """The NMPC's perfect preview covers plant time 0..5 s; samples at 6, 7, 8 s lie outside it (the
+    preview would hold its end values): counted and logged, not silently held."""
+    from ecu_ctrl.application import EcuApplication
+    from ecu_ctrl.node import EcuNode
+    from ecu_ctrl.preview import PerfectPreview
+    from ecu_ctrl.registry import parse_controller_mapping
+
+    spec = parse_controller_mapping({"type": "nmpc", "solver": "fast", "horizon": 20, "preview": "perfect"},
+                                    "t", "phev", 1.0)
+    app = EcuApplication.from_spec(spec, None, PerfectPreview([0, 1, 2, 3, 4, 5], [10.0] * 6))
+    ch = f"prev-{uuid.uuid4().hex[:8]}"
+    ecu_bus, plant_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    node = EcuNode(ecu_bus, app, realtime_factor=10.0, echo_events=False)
+    stop = threading.Event()
+    th = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    th.start()
+    try:
+        assert node.ready.wait(10)
+        pk = Packer("PLANT")
+        for i in range(40, 81):                 # plant time 4.0 .. 8.0 s
+            plant_bus.send(_meas(pk, 35.0))
+            plant_bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
+                                   CmdTimeoutActive=0).to_message())
+            time.sleep(0.01)
+        time.sleep(0.1)
+    finally:
+        stop.set()
+        th.join(10)
+        ecu_bus.shutdown()
+        plant_bus.shutdown()
+    assert sorted(r["step"] for r in node.rows) == [4, 5, 6, 7, 8]
+    assert node.stats.preview_outside_steps == 3
+    assert node.events.counts.get("preview_outside") == 1     # logged once (and every 100th sample)
