@@ -122,30 +122,69 @@ class _Recorder:
         self.bus.shutdown()
 
 
+def secoc_key_file(scn: Scenario, out: Path) -> str:
+    """The SecOC key file both nodes use ('' = profile off); 'generate' writes a fresh key (mode
+    0600) into the run folder -- never printed, never logged."""
+    key = scn.rig.secoc_key
+    if key == "generate":
+        from dbc.secoc import SecOcKey
+
+        path = out / "secoc.key"
+        path.unlink(missing_ok=True)
+        SecOcKey.generate(path)
+        return str(path)
+    return str(scn.resolve(key)) if key else ""
+
+
 # ------------------------------------------------------------------ in-process
 
 def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                    rt_priority: int = 0) -> dict:
     """Both nodes as threads on a python-can ``virtual`` channel named as the scenario's bus
-    (vcan0: the logs carry the real channel name), plus the bus recorder."""
-    from ecu_ctrl.node import EcuNode, build_application
-    from plant_sim.node import build_node
+    (vcan0: the logs carry the real channel name), plus the bus recorder.  With ``faults:`` the
+    ECU is on its own channel (``vcan0.ecu``) and the fault insertion unit's gateway forwards
+    between the two (btms_hil.faults); the recorder records the plant's side."""
+    from ecu_ctrl.node import EcuNode, build_application, secoc_signer
+    from plant_sim.node import build_node, secoc_verifier
 
+    from .faults import Gateway, RestartFault, ecu_channel
+
+    faults = scn.faults
+    restarts = [f for f in faults if isinstance(f, RestartFault)]
+    if any(f.node != "ecu" or not f.end_s for f in restarts):
+        raise ConfigError(f"{scn.source}: faults: restart: in-process only the ECU restarts, at its end_s "
+                          f"(allowed: node: ecu with end_s > start_s; a killed plant needs two processes)")
     rig = replace(scn.rig, interface="virtual")
+    ecu_rig = replace(rig, channel=ecu_channel(rig.channel, "virtual")) if faults else rig
     f = replace(scn.file, rig=rig)
-    app = build_application(f, trip_csv)
+
+    key_file = secoc_key_file(scn, out)
+
+    def make_ecu(bus, out_dir):
+        return EcuNode(bus, build_application(f, trip_csv), platform=scn.platform,
+                       realtime_factor=rig.realtime_factor, timeout_cycles=rig.command_timeout_cycles,
+                       out_dir=out_dir, keep_rows=False, rt_priority=_ecu_priority(rt_priority),
+                       signer=secoc_signer(key_file))
+
     recorder = _Recorder(rig, out)
-    buses = [open_bus(rig, node="PLANT"), open_bus(rig, node="ECU")]
-    ecu = EcuNode(buses[1], app, platform=scn.platform, realtime_factor=rig.realtime_factor,
-                  timeout_cycles=rig.command_timeout_cycles, out_dir=out, keep_rows=False,
-                  rt_priority=_ecu_priority(rt_priority))
-    plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority)
+    buses = [open_bus(rig, node="PLANT"), open_bus(ecu_rig, node="ECU")]
+    gateway = None
+    if faults:
+        gw_buses = [open_bus(rig), open_bus(ecu_rig)]
+        buses += gw_buses
+        gateway = Gateway(gw_buses[0], gw_buses[1], faults, realtime_factor=rig.realtime_factor,
+                          command_period_s=scn.command_period_s, out_dir=out).start()
+    restart_plan = sorted(restarts, key=lambda r: r.start_s)
+    ecu = make_ecu(buses[1], out / "ecu.0" if restart_plan else out)
+    plant = build_node(f, buses[0], out_dir=out, keep_rows=False, rt_priority=rt_priority,
+                       verifier=secoc_verifier(key_file))
     ecu_stop, plant_stop = threading.Event(), threading.Event()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)   # the plant thread must get the GIL within a fraction of its step
     ecu_th = _Thread("ecu", ecu.run, ecu_stop)
     plant_th = _Thread("plant", plant.run, plant_stop)
     interrupted = False
+    restarts_done = []
     try:
         ecu_th.start()
         if not ecu.ready.wait(READY_TIMEOUT_S) or ecu_th.error:
@@ -154,11 +193,27 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
         bar = Progress(plant.n_steps, f"HIL {scn.name} (in-process)", enabled=progress)
         try:
             while plant_th.is_alive():
-                plant_th.join(0.5)
+                plant_th.join(0.5 if not restart_plan else 0.01)
                 bar.update(plant.stats.steps - bar.n)
                 recorder.notifier.check()
                 if ecu_th.error:
                     break
+                t = plant.stats.plant_time_s
+                if restart_plan and ecu_th.is_alive() and t >= restart_plan[0].start_s:
+                    ecu_stop.set()                       # the ECU "dies": no frame after this instant
+                    ecu_th.join(STOP_TIMEOUT_S)
+                    buses[1].shutdown()                  # and its socket with it: nothing queues meanwhile
+                    restarts_done.append({"node": "ecu", "stopped_s": t})
+                elif restart_plan and not ecu_th.is_alive() and t >= restart_plan[0].end_s:
+                    r = restart_plan.pop(0)
+                    ecu_stop = threading.Event()
+                    buses[1] = open_bus(ecu_rig, node="ECU")
+                    ecu = make_ecu(buses[1], out if not restart_plan else out / f"ecu.{len(restarts_done)}")
+                    ecu_th = _Thread("ecu", ecu.run, ecu_stop)
+                    ecu_th.start()
+                    ecu.ready.wait(READY_TIMEOUT_S)
+                    restarts_done[-1].update(started_s=plant.stats.plant_time_s, fault_start_s=r.start_s,
+                                             fault_end_s=r.end_s)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -170,6 +225,8 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
         ecu_stop.set()
         if ecu_th.ident:
             ecu_th.join(STOP_TIMEOUT_S)
+        if gateway:
+            gateway.stop()
         recorder.close()
         for b in buses:
             b.shutdown()
@@ -179,7 +236,12 @@ def run_in_process(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool =
             raise th.error
     if interrupted:
         raise KeyboardInterrupt
-    return {"mode": "in-process", "bus": f"virtual:{rig.channel}"}
+    run = {"mode": "in-process", "bus": f"virtual:{rig.channel}", "secoc": bool(key_file)}
+    if gateway:
+        run["faults"] = {"ecu_bus": f"virtual:{ecu_rig.channel}", "injected": dict(gateway.counts),
+                         "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
+                         "restarts": restarts_done}
+    return run
 
 
 # ------------------------------------------------------------------ two processes
@@ -188,6 +250,7 @@ def _python_env() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault("PYTHONFAULTHANDLER", "1")      # a node that does not stop in time dumps its stacks
     return env
 
 
@@ -200,8 +263,12 @@ def _stop(proc: subprocess.Popen | None) -> int | None:
         try:
             proc.wait(STOP_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            proc.send_signal(signal.SIGABRT)       # faulthandler: every thread's stack into its log
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     return proc.returncode
 
 
@@ -223,15 +290,55 @@ def _log_tail(out: Path, name: str) -> str:
     return lines[-1] if lines else ""
 
 
+def node_scenario_file(scn: Scenario, out: Path) -> str:
+    """The scenario file the node processes read: its own file, unless the scenario was changed in
+    code (``Scenario.replace``: test cases, --bus-log, campaigns) -- then the effective scenario is
+    written to the run folder (``scenario.yaml``; relative cycle and control-model paths made
+    absolute), so both processes run exactly what the launcher validated."""
+    import yaml
+
+    from .scenario import load_scenario
+
+    try:
+        same = Path(scn.source).is_file() and load_scenario(scn.source).mapping() == scn.mapping()
+    except BtmsError:
+        same = False
+    if same:
+        return scn.source
+    data = scn.mapping()
+    for key in ("cycle", "control_model"):
+        value = data.get(key)
+        if value and scn.resolve(value).exists():
+            data[key] = str(scn.resolve(value).resolve())
+    path = out / "scenario.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return str(path)
+
+
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
                   rt_priority: int = 0) -> dict:
-    """Plant and ECU as two OS processes on the scenario's bus (same python executable)."""
+    """Plant and ECU as two OS processes on the scenario's bus (same python executable).  With
+    ``faults:`` the ECU is on the next channel (vcan0 -> vcan1, ``faults.ecu_channel``), the
+    fault gateway runs in this process between the two, and a ``restart`` fault kills a node
+    with SIGKILL at its start_s and starts a new process at its end_s (0: killed for good)."""
+    from .faults import Gateway, RestartFault, ecu_channel
+
     if scn.rig.interface == "virtual":
         raise ConfigError(f"{scn.source}: rig.interface: virtual connects threads of one process only "
                           f"(allowed: socketcan or a real CAN interface for two processes, or --in-process)")
+    faults = scn.faults
+    restarts = sorted((f for f in faults if isinstance(f, RestartFault)), key=lambda f: f.start_s)
+    ecu_rig = replace(scn.rig, channel=ecu_channel(scn.rig.channel, scn.rig.interface)) if faults else scn.rig
     py, env = sys.executable, _python_env()
-    ecu_cmd = [py, "-m", "ecu_ctrl.node", scn.source, "--trip-prediction", str(trip_csv), "--out", str(out)]
-    plant_cmd = [py, "-m", "plant_sim.node", scn.source, "--out", str(out)]
+    source = node_scenario_file(scn, out)
+    ecu_cmd = [py, "-m", "ecu_ctrl.node", source, "--trip-prediction", str(trip_csv), "--out", str(out)]
+    plant_cmd = [py, "-m", "plant_sim.node", source, "--out", str(out)]
+    if faults:
+        ecu_cmd += ["--channel", ecu_rig.channel]
+    key_file = secoc_key_file(scn, out)
+    if key_file:
+        ecu_cmd += ["--secoc-key", key_file]
+        plant_cmd += ["--secoc-key", key_file]
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]
@@ -244,10 +351,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
                                        stdout=logs[name], stderr=subprocess.STDOUT)
         return procs[name]
 
-    recorder = _Recorder(scn.rig, out)
-    interrupted = False
-    try:
-        ecu = start("ecu", ecu_cmd)
+    def wait_ready(ecu):
         end = time.monotonic() + READY_TIMEOUT_S
         while not (out / "ecu.ready").exists():          # the ECU touches it after its first ECU_STATUS
             if ecu.poll() is not None:
@@ -255,32 +359,91 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
             if time.monotonic() > end:
                 raise NodeFailed("ecu", None, f"not on the bus within {READY_TIMEOUT_S:.0f} s")
             time.sleep(0.05)
-        plant = start("plant", plant_cmd)
+
+    def with_out(cmd, folder: Path):
+        folder.mkdir(parents=True, exist_ok=True)
+        return [str(folder) if c == str(out) else c for c in cmd]
+
+    recorder = _Recorder(scn.rig, out)
+    gateway = None
+    killed: dict[str, int] = {}
+    done: list[dict] = []
+    interrupted = False
+    try:
+        if faults:
+            gateway = Gateway(open_bus(scn.rig), open_bus(ecu_rig), faults, realtime_factor=scn.rig.realtime_factor,
+                              command_period_s=scn.command_period_s, out_dir=out).start()
+        first = {n: (with_out(c, out / f"{n}.0") if any(r.node == n for r in restarts) else c)
+                 for n, c in (("ecu", ecu_cmd), ("plant", plant_cmd))}
+        if first["ecu"] is not ecu_cmd:
+            (out / "ecu.0" / "ecu.ready").unlink(missing_ok=True)
+        ecu = start("ecu", first["ecu"])
+        ready_dir = out / "ecu.0" if first["ecu"] is not ecu_cmd else out
+        end = time.monotonic() + READY_TIMEOUT_S
+        while not (ready_dir / "ecu.ready").exists():
+            if ecu.poll() is not None:
+                raise NodeFailed("ecu", ecu.returncode, _log_tail(out, "ecu"))
+            if time.monotonic() > end:
+                raise NodeFailed("ecu", None, f"not on the bus within {READY_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
+        start("plant", first["plant"])
         duration = scn.drive_cycle().duration_s if not scn.duration_s else scn.duration_s
         bar = Progress(int(max(duration, 1)), f"HIL {scn.name} (2 processes)", enabled=progress)
         try:
-            while plant.poll() is None:
-                time.sleep(0.5)
+            while True:
+                plant = procs["plant"]
+                if plant.poll() is not None and not (restarts and restarts[0].node == "plant" and "plant" in killed):
+                    break
+                time.sleep(0.5 if not restarts else 0.02)
                 bar.update(int(_last_time_s(out / "plant.csv")) - bar.n)
                 recorder.notifier.check()
-                if procs["ecu"].poll() is not None:
+                if procs["ecu"].poll() is not None and "ecu" not in killed:
                     break
+                if restarts and gateway is not None:
+                    r, t = restarts[0], gateway.plant_time_s()
+                    if r.node not in killed and t >= r.start_s:
+                        procs[r.node].kill()                     # SIGKILL: no handler runs
+                        procs[r.node].wait()
+                        killed[r.node] = procs[r.node].returncode
+                        done.append({"node": r.node, "stopped_s": t})
+                        if not r.end_s:
+                            restarts.pop(0)
+                            if r.node == "plant":
+                                break
+                    elif r.node in killed and r.end_s and t >= r.end_s:
+                        restarts.pop(0)
+                        del killed[r.node]
+                        if r.node == "ecu":
+                            (out / "ecu.ready").unlink(missing_ok=True)
+                            wait_ready(start("ecu", ecu_cmd))
+                        else:
+                            start("plant", plant_cmd)
+                        done[-1]["started_s"] = t
         except KeyboardInterrupt:
             interrupted = True
         finally:
             bar.close()
     finally:
         rcs = {name: _stop(procs.get(name)) for name in ("plant", "ecu")}
+        if gateway:
+            gateway.stop()
+            for b in gateway.buses.values():
+                b.shutdown()
         recorder.close()
         for fh in logs.values():
             fh.close()
     if interrupted:
         raise KeyboardInterrupt
     for name in ("plant", "ecu"):
-        if rcs[name] not in (0, None):
+        if rcs[name] not in (0, None) and not any(d["node"] == name and "started_s" not in d for d in done):
             raise NodeFailed(name, rcs[name], _log_tail(out, name))
-    return {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
-            "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
+    run = {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
+           "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
+    if gateway:
+        run["faults"] = {"ecu_bus": f"{ecu_rig.interface}:{ecu_rig.channel}", "injected": dict(gateway.counts),
+                         "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
+                         "restarts": done}
+    return run
 
 
 # ------------------------------------------------------------------ records and report
@@ -515,6 +678,16 @@ def write_report(scn: Scenario, out: Path, mil_res: MilResult, run: dict) -> dic
           + (f" (first {scn.duration_s:g} s)" if scn.duration_s else "") + f", bus {run['bus']}.", ""]
     if run.get("commands"):
         md += ["Processes:", "", "```", *run["commands"], "```", ""]
+    if run.get("faults"):
+        fl = run["faults"]
+        md += ["## Faults injected", "",
+               f"The fault insertion unit's gateway between the plant ({run['bus']}) and the ECU "
+               f"({fl['ecu_bus']}); every injected fault with its time is in faults.csv.", "",
+               "| kind | frames/actions |", "|---|---|",
+               *[f"| {k} | {v} |" for k, v in sorted(fl["injected"].items())],
+               *[f"| restart of the {r['node']} | stopped at {r['stopped_s']:.2f} s"
+                 + (f", started at {r['started_s']:.2f} s" if "started_s" in r else "") + " |"
+                 for r in fl.get("restarts", [])], ""]
     md += ["## MIL vs HIL", "", "```", table, "```", "", diff + ".", "",
            "![MIL vs HIL](mil_vs_hil.png)", "", "## Rig timing", "",
            "| quantity | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in timing], "",

@@ -45,8 +45,8 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
 from dbc.bus import open_bus
-from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, WatchedNotifier, add_rt_priority,
-                              install_stop_handlers, pct_ms, set_realtime_priority, write_json)
+from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, EventLog, WatchedNotifier, add_rt_priority,
+                              install_stop_handlers, pct_ms, receive_report, set_realtime_priority, write_json)
 
 from .config import PlantConfig, plant_config, plant_cycle
 from .plant import build_plant
@@ -95,6 +95,12 @@ class PlantStats:
     frames_sent: dict = field(default_factory=dict)
     send_errors: int = 0
     finished: bool = False          # reached the end of the cycle (False: stopped early)
+    cmd_conflicts: int = 0          # sequence conflicts on ECU_FAN_COMMAND (a second sender)
+    cmd_conflict_steps: int = 0     # plant steps on the safe command because of a conflict
+    first_conflict_time_s: float = math.nan
+    first_conflict_bus_s: float = math.nan      # its bus time stamp
+    events: dict = field(default_factory=dict)       # event -> count (plant_events.csv)
+    receive: dict = field(default_factory=dict)      # dbc.node_runtime.receive_report
 
 
 # ---------------------------------------------------------------------------- node
@@ -110,7 +116,8 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, plant, cfg: PlantConfig, *, platform: str = "phev",
                  realtime_factor: float = 1.0, command_cycle_s: float | None = None,
                  timeout_cycles: float = 3.0, duration_s: float = 0.0, out_dir: str | Path | None = None,
-                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0):
+                 clock=time.time, sleep=time.sleep, db=None, keep_rows: bool = True, rt_priority: int = 0,
+                 echo_events: bool = True, verifier=None):
         self.bus, self.plant, self.cfg = bus, plant, cfg
         self.platform = platform
         self.rtf = float(realtime_factor)
@@ -126,10 +133,14 @@ class PlantNode:
                                   f"allowed e.g. 0.001, 0.005, 0.01, 0.02, 0.025, 0.05, 0.1")
             self._cycles_us[name] = cyc_us
         self.command_cycle_s = float(command_cycle_s or cycle_time_s(COMMAND, self.db))
-        ecu_cycles = {n: self.command_cycle_s for n in ("ECU_FAN_COMMAND", "ECU_STATUS", "ECU_DIAG")}
+        ecu_cycles = {n: self.command_cycle_s for n in ("ECU_FAN_COMMAND", "ECU_STATUS", "ECU_DIAG",
+                                                        "ECU_FAN_COMMAND_MAC")
+                      if any(n == m.name and "PLANT" in m.receivers for m in self.db.messages)}
         self.monitor = MessageMonitor("PLANT", self.db, realtime_factor=self.rtf, cycle_times_s=ecu_cycles,
                                       timeout_cycles=timeout_cycles)
         self.packer = Packer("PLANT", self.db)
+        self.verifier = verifier             # dbc.secoc.SecOcVerifier: apply only authenticated commands
+        self._cmd_msg = self.db.get_message_by_name(COMMAND)
         end = plant.duration_s if not duration_s else min(plant.duration_s, duration_s)
         self.n_steps = int(round(end / self.step_s))
         self.clock, self.sleep = clock, sleep
@@ -138,6 +149,9 @@ class PlantNode:
         self.rt_priority = int(rt_priority)          # 0: normal scheduling
         self.rows: list[dict] = []
         self.stats = PlantStats(realtime_factor=self.rtf, step_s=self.step_s)
+        self.events = EventLog("plant", self.out_dir / "plant_events.csv" if self.out_dir else None,
+                               echo=echo_events)
+        self._t0 = clock()
         self._ranges = {}
         self._trip_setup()
 
@@ -218,7 +232,8 @@ class PlantNode:
         stop = stop_event or threading.Event()
         if self.rt_priority:
             set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
-        notifier = self._notifier = WatchedNotifier(self.bus, [self.monitor], timeout=0.05)
+        listener = self.monitor if self.verifier is None else _Authenticated(self)
+        notifier = self._notifier = WatchedNotifier(self.bus, [listener], timeout=0.05)
         writer = CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
             self._loop(stop, writer)
@@ -227,6 +242,7 @@ class PlantNode:
             if writer:
                 writer.close()
             self._finish()
+            self.events.close()
         return self.stats
 
     def _loop(self, stop: threading.Event, writer) -> None:
@@ -246,6 +262,8 @@ class PlantNode:
                 return
             if k % 100 == 0:
                 self._notifier.check()
+            if k % 10 == 0:
+                self._drain_events()
             deadline = t0 + k * wall_step
             now = clock()
             if now < deadline:
@@ -257,12 +275,15 @@ class PlantNode:
             t_us = k * step_us
             t_s = t_us / 1e6
             st.steps, st.plant_time_s = k, t_s
+            self._step_clock = (t_s, now)
 
             # the command for this step: latest valid, else the safe command
-            values = self.monitor.latest(COMMAND) if self.monitor.is_valid(COMMAND, now) else None
+            values = self._command(now)
             if values is None:
                 applied, cmd_step, mode, timed_out = safe, -1, -1, True
                 st.safe_fan_steps += 1
+                if self.monitor.in_conflict(COMMAND, now):
+                    st.cmd_conflict_steps += 1
             else:
                 applied = (min(max(values["FanVelocityCmd"], 0.0), self.cfg.fan_max_mps),
                            min(max(values["TemperingPowerCmd"], 0.0), self.cfg.tempering_max_w))
@@ -313,7 +334,41 @@ class PlantNode:
         if writer:
             writer.write(row)
 
+    def _command(self, now: float) -> dict | None:
+        """The command to apply: the latest valid one; with the SecOC profile the latest
+        AUTHENTICATED one (its MAC frame's bus time counts for the timeout), and never while the
+        command ID is in a sequence conflict."""
+        mon = self.monitor
+        if self.verifier is None:
+            return mon.latest(COMMAND) if mon.is_valid(COMMAND, now) else None
+        auth = self.verifier.authenticated
+        if auth is None or mon.in_conflict(COMMAND, now) or now - auth[1] >= mon.timeout_s(COMMAND) - 1e-9:
+            return None
+        return self._cmd_msg.decode(auth[0], decode_choices=False, scaling=True)
+
+    def plant_time_of(self, bus_time_s: float) -> float:
+        """Plant time at a bus time, from the current step (the loop may lag its deadlines)."""
+        t_s, now = getattr(self, "_step_clock", (0.0, self._t0))
+        return t_s + (bus_time_s - now) * self.rtf
+
+    def _drain_events(self) -> None:
+        """Log the command's E2E transitions; a sequence conflict (a second sender on
+        ECU_FAN_COMMAND) gets its own line and summary fields: the plant is then on its safe
+        command (the monitor invalidates the command at once) until the ID is quiet for a timeout."""
+        for ev in self.monitor.drain_events():
+            t = self.plant_time_of(ev.timestamp_s)
+            self.events.log(ev.timestamp_s, t, ev.message, ev.event, ev.detail)
+            if ev.event == "conflict" and ev.message == COMMAND:
+                st = self.stats
+                st.cmd_conflicts += 1
+                if math.isnan(st.first_conflict_time_s):
+                    st.first_conflict_time_s, st.first_conflict_bus_s = t, ev.timestamp_s
+                self.events.log(ev.timestamp_s, t, "PLANT", "command_conflict",
+                                "a second sender on ECU_FAN_COMMAND: safe command until the ID is quiet "
+                                "for a command timeout")
+
     def _finish(self) -> None:
+        self._drain_events()
         st = self.stats
         lat = getattr(self, "_lateness", np.zeros(0))
         lat = lat[np.isfinite(lat)]
@@ -325,9 +380,41 @@ class PlantNode:
             st.actuation_delay_p50_s, st.actuation_delay_max_s = float(np.median(d)), float(d.max())
         st.cmd_accepted = self.monitor.accepted(COMMAND)
         st.cmd_rejects = self.monitor.rejects(COMMAND)
+        st.events = dict(self.events.counts)
+        st.receive = receive_report(self.monitor, self.bus)
+        if self.verifier is not None:
+            st.receive["secoc"] = dict(self.verifier.counts)
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "plant_summary.json", st.__dict__)
+
+
+class _Authenticated(can.Listener):
+    """The plant's receive path with the SecOC profile: the E2E check first, then every accepted
+    command and MAC frame to the verifier (freshness judged against the plant's own sample)."""
+
+    def __init__(self, node: PlantNode):
+        self.node = node
+
+    def on_message_received(self, msg: can.Message) -> None:
+        node = self.node
+        if node.monitor.update_from_message(msg) is None:
+            return
+        t_s = getattr(node, "_step_clock", (0.0, 0.0))[0]
+        node.verifier.observe(msg.arbitration_id, bytes(msg.data), msg.timestamp,
+                              expected_freshness=int(t_s / node.command_cycle_s + 1e-6))
+
+
+def secoc_verifier(key_file: str, scn: ScenarioFile | None = None, db=None):
+    """The plant's authenticated-command verifier of a key file ('' = profile off)."""
+    if not key_file:
+        return None
+    if key_file == "generate":
+        raise ConfigError("rig.secoc_key: 'generate' is resolved by the launcher (btms hil); a node alone needs "
+                          "--secoc-key FILE (allowed: a key file of mode 0600)")
+    from dbc.secoc import SecOcKey, SecOcVerifier
+
+    return SecOcVerifier(SecOcKey.from_file(scn.resolve(key_file) if scn is not None else Path(key_file)), db)
 
 
 # ---------------------------------------------------------------------------- main
@@ -347,18 +434,28 @@ def main(argv=None, prog: str = "btms plant") -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", required=True, help="folder for plant.csv and plant_summary.json")
     add_rt_priority(ap)
+    ap.add_argument("--secoc-key", metavar="FILE", help="apply only commands authenticated (dbc.secoc) with this "
+                                                        "key file (mode 0600; overrides rig.secoc_key)")
+    ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
+                                      "other side, e.g. vcan1)")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)
     try:
         scn = load_scenario_file(args.scenario)
+        if args.channel:
+            from dataclasses import replace
+
+            scn = replace(scn, rig=replace(scn.rig, channel=args.channel))
         plant_config(scn)                    # the plant's section, before the bus is touched
+        verifier = secoc_verifier(args.secoc_key or scn.rig.secoc_key, scn)
         bus = open_bus(scn.rig, node="PLANT")      # only its IDs, kernel filters on SocketCAN
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        node = build_node(scn, bus, out_dir=args.out, keep_rows=False, rt_priority=args.rt_priority)
+        node = build_node(scn, bus, out_dir=args.out, keep_rows=False, rt_priority=args.rt_priority,
+                          verifier=verifier)
         print(f"{prog}: {scn.name} on {scn.rig.interface}:{scn.rig.channel}, {node.n_steps} steps of "
               f"{node.step_s:g} s at {node.rtf:g}x real time", file=sys.stderr, flush=True)
         st = node.run(stop)

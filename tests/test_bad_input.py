@@ -48,6 +48,7 @@ CORPUS = {
     "huge": ("name: x\n" + "# padding\n" * 200_000, "larger than 1024 KiB"),
     "unknown_cycle": ("cycle: nowhere\n", "cycle: unknown drive cycle 'nowhere'"),
     "cycle_repeats": ("cycle: 100000000xudds\n", "cycle: '100000000xudds': 100000000 repeats (allowed: 1..100xNAME)"),
+    "fault_kind": ("faults: [{kind: lose}]\n", "faults[0].kind: 'lose' is not allowed (allowed: loss | delay"),
     "control_model_missing": ("control_model: no_such_model\n", "control_model: 'no_such_model' is not a packaged "
                                                                 "control model"),
 }
