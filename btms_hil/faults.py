@@ -35,12 +35,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import math
 import random
 import re
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import can

@@ -489,14 +489,14 @@ def hil_records(scn: Scenario, out: Path, mil: RunRecord) -> tuple[RunRecord, Ru
     for t, h in zip(grid, dt):
         in_sample = (tp >= t - 1e-9) & (tp < t + h - 1e-9)
         j = by_step.get(int(round(t / sample_s)))
-        ecu = (lambda col: e[col][j] if j is not None else math.nan)
+        ecu = dict.fromkeys(e, math.nan) if j is None else {col: e[col][j] for col in e}
         rec.append(time_s=t, module_temp_c=float(np.interp(t, tp, p["module_temp_c"])),
                    inlet_temp_c=float(np.interp(t, tp, p["inlet_temp_c"])),
                    current_a=float(np.interp(t, tp, p["current_a"])), soc=float(np.interp(t, tp, p["soc"])),
                    fan_velocity_mps=_mean(p["fan_velocity_mps"][in_sample]),
                    tempering_power_w=_mean(p["tempering_power_w"][in_sample]),
-                   status=ecu("status"), iterations=ecu("iterations"), fallback=ecu("fallback"),
-                   turnaround_s=ecu("turnaround_s"), cost=ecu("cost"), round_trip_s=ecu("round_trip_s"))
+                   status=ecu["status"], iterations=ecu["iterations"], fallback=ecu["fallback"],
+                   turnaround_s=ecu["turnaround_s"], cost=ecu["cost"], round_trip_s=ecu["round_trip_s"])
     return rec, fine
 
 

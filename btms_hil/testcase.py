@@ -114,7 +114,8 @@ class TestCase:
 
 def load_case(path: str | Path):
     """(TestCase, its Scenario) -- both validated (faults too)."""
-    from .scenario import PACKAGED_DIR as SCN_DIR, load_scenario
+    from .scenario import PACKAGED_DIR as SCN_DIR
+    from .scenario import load_scenario
 
     path = Path(path)
     case = from_mapping(TestCase, load_yaml(path), str(path), source=str(path), base_dir=str(path.resolve().parent))
@@ -307,7 +308,8 @@ def readme_section(results: dict, source: str) -> str:
                     + " | ".join(_fmt(m.get(k)) for k, _ in README_COLUMNS) + " |")
     return "\n".join([README_BEGIN, "## Fault insertion and verdicts", "",
                       f"The packaged fault suite (`btms_hil/testcases/*.yaml`, a hot 120 s US06 window), each case "
-                      f"with its verdict; generated from `{source}` by `python -m btms_hil.testcase --readme {source}`. "
+                      f"with its verdict; generated from `{source}` by "
+                      f"`python -m btms_hil.testcase --readme {source}`. "
                       + results["header"], "", *rows, "", README_END])
 
 

@@ -60,8 +60,19 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, load_database
 from dbc.bus import open_bus
-from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, EventLog, WatchedNotifier, add_rt_priority,
-                              install_stop_handlers, pct_ms, receive_report, set_realtime_priority, write_json)
+from dbc.node_runtime import (
+    EXIT_USAGE,
+    ArgumentParser,
+    CsvRows,
+    EventLog,
+    WatchedNotifier,
+    add_rt_priority,
+    install_stop_handlers,
+    pct_ms,
+    receive_report,
+    set_realtime_priority,
+    write_json,
+)
 
 from .application import EcuApplication, EcuInputs
 from .controller import SolverStatus
@@ -93,12 +104,7 @@ def build_application(scn: ScenarioFile, trip_csv: str | Path | None, db=None) -
 
     spec = parse_controller(scn)
     params = load_control_model(scn)
-    trip = None
-    if trip_csv is not None:
-        try:
-            trip = PerfectPreview.from_csv(trip_csv)
-        except (OSError, ValueError) as exc:        # the preview's own parse errors are ValueErrors
-            raise ConfigError(f"{trip_csv}: trip prediction: {exc}") from None
+    trip = None if trip_csv is None else PerfectPreview.from_csv(trip_csv)   # a bad file: ConfigError
     return EcuApplication.from_spec(spec, params, trip, db=db)
 
 

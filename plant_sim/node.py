@@ -45,8 +45,19 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
 from dbc.bus import open_bus
-from dbc.node_runtime import (EXIT_USAGE, ArgumentParser, CsvRows, EventLog, WatchedNotifier, add_rt_priority,
-                              install_stop_handlers, pct_ms, receive_report, set_realtime_priority, write_json)
+from dbc.node_runtime import (
+    EXIT_USAGE,
+    ArgumentParser,
+    CsvRows,
+    EventLog,
+    WatchedNotifier,
+    add_rt_priority,
+    install_stop_handlers,
+    pct_ms,
+    receive_report,
+    set_realtime_priority,
+    write_json,
+)
 
 from .config import PlantConfig, plant_config, plant_cycle
 from .plant import build_plant

@@ -24,8 +24,8 @@ from xml.etree import ElementTree as ET
 import can
 import pytest
 
-from btms_hil.faults import Gateway, parse_faults
 from btms_hil import testcase
+from btms_hil.faults import Gateway, parse_faults
 from btms_hil.testcase import load_case, packaged_cases
 from btms_schema import ConfigError, RigError
 from dbc import MessageMonitor, Packer
@@ -137,7 +137,7 @@ def test_bit_errors_are_caught_by_the_crc_and_sensor_faults_pass_it():
                   {"kind": "sensor", "signal": "ModuleTemp", "offset": 5.0}])
     try:
         pk = Packer("PLANT")
-        for i in range(40):
+        for _ in range(40):
             pair.plant.send(_meas(pk, 30.0))
             pair.plant.send(pk.pack("PLANT_DIAG", CmdRejectCount=0, PlantOverruns=0, StepJitterMax=0.0).to_message())
         got = pair.drain(pair.ecu)
@@ -269,8 +269,8 @@ def test_vcan_kill_9_and_restart_of_the_ecu_process_through_the_gateway(tmp_path
     within 3 command periods, accepts the new ECU's first command (INITIAL after the timeout), and
     the killed ECU's ecu.csv lost at most one sample against the bus log."""
     from btms_hil.hil import record_hil
-    from btms_hil.testcase import metrics
     from btms_hil.scenario import load_scenario
+    from btms_hil.testcase import metrics
 
     base = load_scenario("us06_hot_rule_based")
     # the guest's python is ~20x slower: a 100 ms plant step (as tests/test_rig_vcan.py), and time for

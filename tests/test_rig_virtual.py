@@ -15,13 +15,12 @@ import sys
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
-
-from dataclasses import replace
 
 from btms_hil.hil import read_csv, run_hil
 from btms_hil.mil import run_mil
@@ -525,8 +524,9 @@ def test_node_commands_validate_every_section_before_starting(tmp_path, kind):
     proc = _run(["-m", "btms_hil.cli", kind, str(scn), "--out", str(tmp_path / "out")])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     line, = proc.stderr.strip().splitlines()
-    assert ("plant.initial_soc: 7.0 is out of range" if kind == "ecu" else "controller.v_max_mps: -1.0 is out of range") \
-        in line, line
+    needle = ("plant.initial_soc: 7.0 is out of range" if kind == "ecu"
+              else "controller.v_max_mps: -1.0 is out of range")
+    assert needle in line, line
     assert not (tmp_path / "out").exists()
 
 
@@ -554,8 +554,8 @@ def test_realtime_priority_request_that_cannot_be_met_is_an_error(tmp_path):
     scn = write_scenario(tmp_path)
     proc = _run(["-m", "plant_sim.node", str(scn), "--out", str(tmp_path), "--rt-priority", "100"])
     assert proc.returncode == 2 and "--rt-priority: 100 is out of range (allowed: 1..99)" in proc.stderr
-    from dbc.node_runtime import set_realtime_priority
     from btms_schema import ConfigError
+    from dbc.node_runtime import set_realtime_priority
 
     with pytest.raises(ConfigError, match="SCHED_FIFO"):
         set_realtime_priority(0)          # 0 is not a FIFO priority (EINVAL), with or without root
@@ -598,7 +598,8 @@ def test_mil_and_hil_apply_the_same_commands_under_solver_failures(tmp_path, rig
     assert set(range(10)) <= set(hil) and len(mil.rows) >= 10
     for i, row in enumerate(mil.rows[:10]):
         h = hil[i]
-        assert (h["mode"], h["fallback"], h["solver_fallback"]) == (row["mode"], row["fallback"], row["solver_fallback"])
+        keys = ("mode", "fallback", "solver_fallback")
+        assert tuple(h[k] for k in keys) == tuple(row[k] for k in keys)
         assert h["fan_velocity_mps"] == pytest.approx(row["fan_velocity_mps"], abs=1e-9), i
     modes = [r["mode"] for r in mil.rows]
     assert [k for k, m in enumerate(modes) if m == "FALLBACK"] == sorted(_ScriptedSolver.FAILED_AT)
