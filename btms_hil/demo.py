@@ -73,8 +73,16 @@ def main(argv=None) -> int:
             if rc == 0:
                 rc = _run(hil + ["--report-only"])
         else:
-            print("demo: the VM could not be set up; falling back to python-can's virtual bus", flush=True)
-            mode = "in-process"
+            from .netns import unavailable
+
+            if unavailable() is None:
+                print("demo: the VM could not be set up; plant and ECU run as two processes on python-can's "
+                      "udp_multicast in a private network namespace (only lo)", flush=True)
+                mode = "netns"
+                rc = _run(hil + ["--netns", "--force"])
+            else:
+                print("demo: the VM could not be set up; falling back to python-can's virtual bus", flush=True)
+                mode = "in-process"
     if mode == "in-process":
         print("demo: NOTE - no SocketCAN here: plant and ECU run as threads in ONE process on python-can's "
               "virtual bus (not a real CAN interface)", flush=True)

@@ -59,6 +59,7 @@ ROOT = Path(__file__).resolve().parents[1]
 IN_PROCESS_NOTE = ("IN-PROCESS RUN: plant and ECU ran as two threads of one process on python-can's "
                    "`virtual` bus (no vcan0 on this host), not as two OS processes on SocketCAN.")
 PROCESSES_NOTE = "Plant and ECU ran as two OS processes on {bus}."
+UDP_GROUP = "239.74.163.2"        # python-can's DEFAULT_GROUP_IPv4 (--netns)
 READY_TIMEOUT_S = 300.0          # ECU start-up (imports, NLP build); the VM's python is ~20x slower
 STOP_TIMEOUT_S = 30.0
 
@@ -753,6 +754,9 @@ def main(argv=None, prog: str = "btms hil") -> int:
     ap.add_argument("--force", action="store_true", help="replace an existing run folder")
     ap.add_argument("--in-process", action="store_true",
                     help="both nodes as threads on python-can's virtual bus (hosts without vcan0)")
+    ap.add_argument("--netns", action="store_true",
+                    help="no kernel CAN: plant and ECU as two OS processes on python-can's udp_multicast, inside a "
+                         "private network namespace whose only interface is lo (btms_hil.netns)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--bus-log", metavar="NAME", help="bus recording in the run folder, format by suffix: .log "
                                                       "(candump), .asc, .blf, .trc, .mf4 (default rig.bus_log)")
@@ -765,12 +769,25 @@ def main(argv=None, prog: str = "btms hil") -> int:
                        help="record only (plant, ECU, bus log); --report-only writes the report later")
     phase.add_argument("--report-only", action="store_true",
                        help="run MIL and write the report for a run recorded with --no-report")
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = ap.parse_args(argv)
     out = None
     try:
         scn = load_scenario(args.scenario)
         if args.bus_log:
             scn = scn.replace(rig=dict(scn.mapping()["rig"], bus_log=args.bus_log))
+        if args.netns:
+            if args.in_process:
+                raise ConfigError("--netns: runs two OS processes (allowed: --netns or --in-process, not both)")
+            from . import netns
+
+            if not netns.inside():                   # the whole launcher once into the namespace
+                why = netns.unavailable()
+                if why:
+                    raise RigError(f"--netns: {why}")
+                return subprocess.call(netns.netns_argv([sys.executable, "-m", "btms_hil.cli", "hil", *argv]))
+            # python-can's IPv4 group: loopback does not deliver IPv6 multicast; the namespace is this run's
+            scn = scn.replace(rig=dict(scn.mapping()["rig"], interface="udp_multicast", channel=UDP_GROUP))
         out = Path(args.out) if args.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_hil_{scn.name}"
         if not args.in_process and not args.report_only:
             open_bus(scn.rig).shutdown()          # a missing bus: one line now, before any file

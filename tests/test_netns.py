@@ -17,6 +17,7 @@ import pytest
 
 from btms_hil.netns import netns_argv, run_group, unavailable
 
+ROOT = Path(__file__).resolve().parents[1]
 N_FRAMES = 3000
 
 INSIDE = r'''
@@ -103,3 +104,23 @@ def test_run_groups_are_site_local_and_differ_per_run():
         a, b, c, d = map(int, group.split("."))
         assert a == 239 and 0 <= b <= 255 and 0 <= c <= 255 and 1 <= d <= 255
         assert 20000 <= port < 60000
+
+
+def test_hil_netns_runs_plant_and_ecu_as_two_processes_on_udp_multicast(tmp_path):
+    """`btms hil --netns`, the host fallback without kernel CAN: plant and ECU are two OS
+    processes on python-can's udp_multicast inside a private namespace (only lo), the
+    launcher records the bus, and the run equals its MIL twin."""
+    import json
+
+    scn = tmp_path / "ns.yaml"
+    scn.write_text("name: ns\ncycle: udds\nduration_s: 20\nplant: {initial_temp_c: 35.3, step_s: 0.01}\n"
+                   "controller: {type: pid, setpoint_c: 35.0}\nrig: {realtime_factor: 10}\n")
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(scn), "--netns", "--out", str(out),
+                        "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "report.md").read_text().splitlines()[0] == \
+        "Plant and ECU ran as two OS processes on udp_multicast:239.74.163.2."
+    rep = json.loads((out / "hil.json").read_text())
+    assert rep["hil"]["plant_finished"] and rep["hil"]["cmd_rejects"] == 0 and rep["hil"]["meas_rejects"] == 0
+    assert rep["comparison"]["max_abs_temp_diff_k"] < 0.02 and rep["bus_log_ok"], rep["bus_log_problems"]
