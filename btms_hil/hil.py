@@ -571,17 +571,27 @@ def plot_mil_vs_hil(mil: RunRecord, fine: RunRecord, hil: RunRecord, path: Path,
     import matplotlib.pyplot as plt
 
     act = "tempering_power_w" if ev else "fan_velocity_mps"
+    scale = 1e-3 if ev else 1.0                      # the EV's tempering power in kW
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1.3]})
     ax[0].plot(mil.column("time_s"), mil.column("module_temp_c"), lw=1.6, label="MIL")
     ax[0].plot(fine.column("time_s"), fine.column("module_temp_c"), lw=1.0, ls="--", label="HIL (CAN)")
     ax[0].axhline(mil.temp_limit_c, color="r", ls=":", lw=0.8, label="limit")
-    ax[1].step(mil.column("time_s"), mil.column(act), where="post", lw=1.4, label="MIL")
-    ax[1].step(fine.column("time_s"), fine.column(act), where="post", lw=0.9, ls="--", label="HIL applied")
+    ax[1].step(mil.column("time_s"), mil.column(act) * scale, where="post", lw=1.4, label="MIL")
+    ax[1].step(fine.column("time_s"), fine.column(act) * scale, where="post", lw=0.9, ls="--", label="HIL applied")
+    # the plant's safe command (start-up before the ECU's first command, or a command timeout): shaded,
+    # so a spike at t = 0 explains itself
+    t_fine, safe = fine.column("time_s"), fine.column("safe_fan_active") > 0.5
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], safe.astype(int), [0]))))
+    for k, (i0, i1) in enumerate(zip(edges[::2], edges[1::2])):
+        t0, t1 = t_fine[i0], t_fine[min(i1, t_fine.size - 1)]
+        t1 = max(t1, t0 + 0.006 * (t_fine[-1] - t_fine[0]))      # a 0.1 s start-up stays visible
+        ax[1].axvspan(t0, t1, color="orange", alpha=0.35, lw=0,
+                      label="plant's safe command (start-up or timeout)" if k == 0 else None)
     n = min(len(mil), len(hil))
     ax[2].plot(mil.column("time_s")[:n], hil.column("module_temp_c")[:n] - mil.column("module_temp_c")[:n],
                lw=1.0, color="k")
     ax[0].set_ylabel("module temperature [°C]")
-    ax[1].set_ylabel("tempering power [W]" if ev else "fan air velocity [m/s]")
+    ax[1].set_ylabel("tempering power [kW]" if ev else "fan air velocity [m/s]")
     ax[2].set_ylabel("T_HIL - T_MIL [K]")
     ax[2].set_xlabel("time [s]")
     for a in ax:
@@ -611,6 +621,9 @@ def plot_timing(out: Path, path: Path, title: str) -> Path:
     ax[1].plot(p["time_s"], p["lateness_max_ms"], lw=0.6)
     ax[1].set_ylabel("plant lateness, max per 100 ms [ms]")
     ax[1].set_xlabel("plant time [s]")
+    from matplotlib.ticker import FuncFormatter
+
+    ax[0].yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))    # 0.1, 1, 10 -- not 10^-1
     for a in ax:
         a.grid(alpha=0.3, which="both")
     fig.suptitle(title)
