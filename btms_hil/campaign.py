@@ -212,17 +212,32 @@ def run_scenarios(scenarios: list[Scenario], out: str | Path, *, scheduler: str 
     run's folder is ``out/<scenario name>`` (what ``btms sweep --workers`` uses)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict | None] = [None] * len(scenarios)
+    jobs = [((s.mapping(), s.base_dir, str((out / s.name).resolve()), s.name), {}, i)
+            for i, s in enumerate(scenarios)]
+
+    def done(i, row):
+        rows[i] = row
+
+    _run_on_dask(jobs, done, scheduler=scheduler, workers=workers, label=label, progress=progress)
+    return rows
+
+
+def _run_on_dask(jobs, on_result, *, scheduler, workers, label: str, progress: bool, on_client=None) -> None:
+    """``run_one(*args, **kwargs)`` for every (args, kwargs, tag) on a Dask cluster (an existing
+    one, or a LocalCluster closed afterwards); ``on_result(tag, row)`` as each finishes, with a
+    progress bar.  The one loop the sweep and the campaign share."""
     client, cluster = _client(scheduler, workers)
     from dask.distributed import as_completed
 
     try:
-        futures = {client.submit(run_one, s.mapping(), s.base_dir, str((out / s.name).resolve()), s.name,
-                                 pure=False): i for i, s in enumerate(scenarios)}
-        rows: list[dict | None] = [None] * len(scenarios)
-        bar = Progress(len(scenarios), label, enabled=progress)
+        if on_client:
+            on_client(client)
+        futures = {client.submit(run_one, *args, pure=False, **kwargs): tag for args, kwargs, tag in jobs}
+        bar = Progress(len(futures), label, enabled=progress)
         try:
             for fut in as_completed(futures):
-                rows[futures[fut]] = fut.result()
+                on_result(futures[fut], fut.result())
                 bar.update()
         finally:
             bar.close()
@@ -230,7 +245,6 @@ def run_scenarios(scenarios: list[Scenario], out: str | Path, *, scheduler: str 
         client.close()
         if cluster is not None:
             cluster.close()
-    return rows
 
 
 def _row(campaign: Campaign, run: Run, outcome: dict, commit: str) -> dict:
@@ -293,30 +307,20 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
         return stats
     out.mkdir(parents=True, exist_ok=True)
     commit = git_commit()
-    from dask.distributed import as_completed
-
     t0 = time.perf_counter()
-    client, cluster = _client(scheduler, workers)
-    try:
+    jobs = [((run.data, campaign.base_dir, str((out / "runs" / run.scenario_hash).resolve()), run.name),
+             {"key": f"btms-{run.scenario_hash}"}, run) for run in todo]
+
+    def done(run, row):
+        rows.append(_row(campaign, run, row, commit))
+        write_results(table, rows)              # after every run: an interrupted campaign resumes
+        stats["ran"] += 1
+
+    def count_workers(client):
         stats["workers"] = len(client.scheduler_info()["workers"])
-        futures = {}
-        for run in todo:
-            fut = client.submit(run_one, run.data, campaign.base_dir, str((out / "runs" / run.scenario_hash).resolve()),
-                                run.name, key=f"btms-{run.scenario_hash}", pure=False)
-            futures[fut] = run
-        bar = Progress(len(todo), f"campaign {campaign.name}", enabled=progress)
-        try:
-            for fut in as_completed(futures):
-                rows.append(_row(campaign, futures[fut], fut.result(), commit))
-                write_results(table, rows)
-                stats["ran"] += 1
-                bar.update()
-        finally:
-            bar.close()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+
+    _run_on_dask(jobs, done, scheduler=scheduler, workers=workers, label=f"campaign {campaign.name}",
+                 progress=progress, on_client=count_workers)
     stats["wall_s"] = time.perf_counter() - t0
     return stats
 
