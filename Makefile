@@ -39,7 +39,7 @@ vm-setup:
 ## every vcan-marked test in one VM boot (python in the guest is ~20x slower: name the files)
 VCAN_TESTS := $(shell grep -l 'mark.vcan' tests/test_*.py 2>/dev/null)
 test-vcan: install
-	launch_scripts/vm/pytest-vcan --timeout 1800 -q -p no:cacheprovider $(VCAN_TESTS)
+	launch_scripts/vm/pytest-vcan --timeout 1800 -q --tb=short -p no:cacheprovider $(VCAN_TESTS)
 
 ## full benchmark + HIL figures into the committed JSON, then the README tables from it
 bench: install

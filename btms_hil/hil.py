@@ -285,9 +285,13 @@ def _last_time_s(path: Path) -> float:
         return 0.0
 
 
-def _log_tail(out: Path, name: str) -> str:
+def _log_tail(out: Path, name: str, rc: int | None = 1) -> str:
+    """The node log's last line (its one-line error); for a node stopped by a signal (rc < 0,
+    e.g. SIGABRT after it ignored SIGINT) the faulthandler dump at the end of the log instead."""
     log = out / f"{name}.log"
     lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+    if rc is not None and rc < 0:
+        return "\n".join(lines[-40:])
     return lines[-1] if lines else ""
 
 
@@ -437,7 +441,7 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
         raise KeyboardInterrupt
     for name in ("plant", "ecu"):
         if rcs[name] not in (0, None) and not any(d["node"] == name and "started_s" not in d for d in done):
-            raise NodeFailed(name, rcs[name], _log_tail(out, name))
+            raise NodeFailed(name, rcs[name], _log_tail(out, name, rcs[name]))
     run = {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
            "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
     if gateway:

@@ -188,7 +188,10 @@ class _Receiver(can.Listener):
         self.monitor, self.trigger_id, self.sample_s = node.monitor, trigger_id, sample_s
         self.required = tuple(n for n in required if n != TRIGGER)
         self.supervised = tuple(required)
-        self.triggers: queue.SimpleQueue = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: CPython's SimpleQueue.get(timeout) blocks forever when a signal
+        # handler outlasts the timeout (it retries with a negative one); the ECU's main loop waits here
+        # when SIGINT arrives, and after a plant kill no put() would ever wake it (tests/test_faults.py)
+        self.triggers: queue.Queue = queue.Queue()
         self._last_k: int | None = None
         self._pending: tuple | None = None          # (k, stamp, plant_time, values, since_s)
         self._prev_status_s = -math.inf

@@ -398,3 +398,48 @@ def test_ecu_flags_a_plant_time_outside_the_trip_prediction():
     assert sorted(r["step"] for r in node.rows) == [4, 5, 6, 7, 8]
     assert node.stats.preview_outside_steps == 3
     assert node.events.counts.get("preview_outside") == 1     # logged once (and every 100th sample)
+
+
+def test_ecu_loop_stops_on_a_signal_whose_handler_outlasts_the_wait():
+    """The ECU's main loop waits for samples with a 10 ms timeout.  A stop signal whose handler
+    takes longer than what is left of that wait (a CPU-starved VM) once made CPython's
+    SimpleQueue.get retry with a negative timeout, i.e. forever: after a plant kill no frame
+    woke it and the ECU ignored SIGINT (the VM kill -9 test failed 1 run in 4).  Run in the main
+    thread, as in the node process; SIGALRM breaks a hang so the test fails instead of hanging."""
+    import os
+    import signal
+
+    from ecu_ctrl.application import EcuApplication
+    from ecu_ctrl.node import EcuNode
+    from ecu_ctrl.registry import ControllerSpec, RuleBasedConfig
+
+    def hung(_signum, _frame):
+        raise TimeoutError("the ECU loop ignored the stop signal")
+
+    old = signal.getsignal(signal.SIGUSR1), signal.signal(signal.SIGALRM, hung)
+    try:
+        for delay_s in (0.3, 0.304, 0.307):      # several phases of the 10 ms wait
+            bus = can.Bus(interface="virtual", channel=f"sig-{uuid.uuid4().hex[:8]}")
+            node = EcuNode(bus, EcuApplication.from_spec(ControllerSpec("rule_based", RuleBasedConfig())),
+                           realtime_factor=1.0, echo_events=False)
+            stop = threading.Event()
+
+            def slow_stop(_signum, _frame, stop=stop):
+                time.sleep(0.05)                 # 5x the loop's wait: its deadline has passed on return
+                stop.set()
+
+            signal.signal(signal.SIGUSR1, slow_stop)
+            timer = threading.Timer(delay_s, os.kill, (os.getpid(), signal.SIGUSR1))
+            t0 = time.monotonic()
+            timer.start()
+            signal.alarm(5)
+            try:
+                node.run(stop)
+            finally:
+                signal.alarm(0)
+                timer.cancel()
+                bus.shutdown()
+            assert stop.is_set() and time.monotonic() - t0 < 4.0
+    finally:
+        signal.signal(signal.SIGUSR1, old[0])
+        signal.signal(signal.SIGALRM, old[1])
