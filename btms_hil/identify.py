@@ -16,9 +16,12 @@ Against the built-in plant (``btms identify [--parameters thesis|public]``):
 4. Write ``control_model.yaml`` (scenario key ``control_model``), ``identification.json`` and
    ``identification.png`` (cooling rate over V; temperature error over time).
 
-From a recorded run (``btms identify --from RUN_DIR_OR_CSV``): a MIL run's timeseries.csv, a
-HIL run's plant.csv, or any CSV with the columns time_s, current_a, (fan_)velocity_mps,
-inlet_temp_c, module_temp_c - so the control model can be fitted to a plant that is not ours.
+From a recorded run (``btms identify --from RUN``): a MIL run's timeseries.csv, a HIL run's
+plant.csv, any CSV with the columns time_s, current_a, (fan_)velocity_mps, inlet_temp_c,
+module_temp_c, or a bus log (``bus.log`` candump, .asc, .blf, .trc, .mf4) decoded with the DBC
+(``--dbc``, default dbc/btms.dbc): ModuleTemp, InletAirTemp, CellCurrent from PLANT_MEASUREMENTS,
+FanVelocityApplied from PLANT_STATUS, PlantTime as the time axis - so the control model can be
+fitted to a plant that is not ours, from nothing but its traffic on the contract's bus.
 """
 from __future__ import annotations
 
@@ -275,23 +278,80 @@ def format_result(result: dict, res) -> str:
 _ALIASES = {"velocity_mps": ("velocity_mps", "fan_velocity_mps")}
 
 
-def load_run(path: str | Path, sample_s: float = 1.0):
-    """A Recording from a run folder (MIL timeseries.csv or HIL plant.csv) or a CSV file.
+#: the DBC signals a bus log gives the recording: (message, signal) per column; PlantTime is the time axis
+BUS_SIGNALS = {"time_s": ("PLANT_STATUS", "PlantTime"), "module_temp_c": ("PLANT_MEASUREMENTS", "ModuleTemp"),
+               "inlet_temp_c": ("PLANT_MEASUREMENTS", "InletAirTemp"),
+               "current_a": ("PLANT_MEASUREMENTS", "CellCurrent"),
+               "velocity_mps": ("PLANT_STATUS", "FanVelocityApplied")}
+RECORDING_SUFFIXES = (".csv",)
 
-    Rows faster than ``sample_s`` are aggregated per interval: temperature at the interval's
-    start, current as its RMS with the mean's sign (Joule heat is I^2), fan velocity mean."""
-    import csv
 
-    from ecu_ctrl.identification import Recording
+def _bus_log_realtime_factor(path: Path, db) -> float:
+    """Plant seconds per bus second over the log (PlantTime against the frames' timestamps): the
+    rate it was recorded at, so the receiver checks time out and spot repeats as on the rig."""
+    import can
+
+    frame_id = db.get_message_by_name("PLANT_STATUS").frame_id
+    first = last = None
+    try:
+        for msg in can.LogReader(str(path)):
+            if msg.arbitration_id == frame_id and not msg.is_error_frame and len(msg.data) == 8:
+                pt = db.decode_message(frame_id, msg.data)["PlantTime"]
+                first = first or (msg.timestamp, pt)
+                last = (msg.timestamp, pt)
+    except ValueError:      # unreadable: DecodedLog says so with the format's name
+        return 1.0
+    if first is None or last[0] <= first[0] or last[1] <= first[1]:
+        return 1.0
+    return float((last[1] - first[1]) / (last[0] - first[0]))
+
+
+def load_bus_log(path: str | Path, dbc: str | Path | None = None) -> dict[str, np.ndarray]:
+    """A recorded run from its bus log, decoded with the DBC (``dbc/btms.dbc`` by default).
+
+    Only frames the receiver's checks accept (CRC, counter, DLC, ranges: dbc.buslog.DecodedLog)
+    count.  One row per accepted PLANT_STATUS: its PlantTime and FanVelocityApplied, with the
+    latest PLANT_MEASUREMENTS before it (ModuleTemp, InletAirTemp, CellCurrent; the plant sends
+    it first in each period), each measurement used once.  Values carry the DBC's quantisation
+    (0.01 K, 0.02 A, 0.01 m/s, 1 ms)."""
+    from dbc.buslog import DecodedLog
+    from dbc.codec import DEFAULT_DBC_PATH, load_database
 
     path = Path(path)
-    if path.is_dir():
-        for name in ("timeseries.csv", "plant.csv"):
-            if (path / name).is_file():
-                path = path / name
-                break
-        else:
-            raise ConfigError(f"{path}: no timeseries.csv (MIL) or plant.csv (HIL) in the run folder")
+    dbc = Path(dbc) if dbc else DEFAULT_DBC_PATH
+    db = load_database(dbc)
+    log = DecodedLog(path, db, realtime_factor=_bus_log_realtime_factor(path, db) if path.is_file() else 1.0)
+    n_meas, n_status = log.count("PLANT_MEASUREMENTS"), log.count("PLANT_STATUS")
+    if not n_meas or not n_status:
+        missing = " and ".join(m for m, n in (("PLANT_MEASUREMENTS", n_meas), ("PLANT_STATUS", n_status)) if not n)
+        rej = f", {sum(log.rejected.values())} rejected by the checks ({log.rejected})" if log.rejected else ""
+        raise ConfigError(f"{path}: no accepted {missing} frame among {log.read} frames{rej} "
+                          f"(needs the plant's frames of {dbc.name}: ModuleTemp, InletAirTemp, CellCurrent, "
+                          f"PlantTime, FanVelocityApplied)")
+    rows, meas = [], None
+    for _ts, name, values in log.frames:
+        if name == "PLANT_MEASUREMENTS":
+            meas = values
+        elif name == "PLANT_STATUS" and meas is not None:
+            t = values["PlantTime"]
+            if rows and t <= rows[-1][0]:
+                if t < rows[-1][0]:
+                    raise ConfigError(f"{path}: PlantTime goes back from {rows[-1][0]:.3f} s to {t:.3f} s "
+                                      f"(several runs in one log? allowed: one run per log)")
+                continue
+            rows.append((t, meas["ModuleTemp"], meas["InletAirTemp"], meas["CellCurrent"],
+                         values["FanVelocityApplied"]))
+            meas = None
+    if len(rows) < 3:
+        raise ConfigError(f"{path}: only {len(rows)} PLANT_MEASUREMENTS/PLANT_STATUS pairs (allowed: >= 3)")
+    data = np.asarray(rows, dtype=float)
+    return {c: data[:, i] for i, c in enumerate(("time_s", "module_temp_c", "inlet_temp_c", "current_a",
+                                                  "velocity_mps"))}
+
+
+def _load_csv_columns(path: Path) -> dict[str, np.ndarray]:
+    import csv
+
     try:
         with path.open(newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -311,29 +371,68 @@ def load_run(path: str | Path, sample_s: float = 1.0):
         else:
             raise ConfigError(f"{path}: recording lacks column {c} (allowed names: "
                               f"{', '.join(_ALIASES.get(c, (c,)))})")
+    return cols
+
+
+def _aggregate(cols: dict[str, np.ndarray], sample_s: float) -> dict[str, np.ndarray]:
+    """Rows faster than ``sample_s`` per interval: temperatures at the interval's start, current as
+    its RMS with the mean's sign (Joule heat is I^2), fan velocity mean."""
     t = cols["time_s"]
-    if t.size > 1 and np.median(np.diff(t)) < 0.999 * sample_s:
-        k = np.floor((t - t[0]) / sample_s + 1e-9).astype(int)
-        starts = np.flatnonzero(np.r_[True, np.diff(k) > 0])
-        ends = np.r_[starts[1:], t.size]
-        agg = {c: np.empty(starts.size) for c in COLUMNS}
-        for j, (a, b) in enumerate(zip(starts, ends)):
-            i = cols["current_a"][a:b]
-            agg["time_s"][j] = t[a]
-            agg["module_temp_c"][j] = cols["module_temp_c"][a]
-            agg["inlet_temp_c"][j] = cols["inlet_temp_c"][a]
-            agg["current_a"][j] = math.copysign(math.sqrt(float(np.mean(i * i))), float(np.mean(i)))
-            agg["velocity_mps"][j] = float(np.mean(cols["velocity_mps"][a:b]))
-        cols = agg
-    return Recording(*(cols[c] for c in COLUMNS))
+    if not (t.size > 1 and np.median(np.diff(t)) < 0.999 * sample_s):
+        return cols
+    k = np.floor((t - t[0]) / sample_s + 1e-9).astype(int)
+    starts = np.flatnonzero(np.r_[True, np.diff(k) > 0])
+    ends = np.r_[starts[1:], t.size]
+    agg = {c: np.empty(starts.size) for c in COLUMNS}
+    for j, (a, b) in enumerate(zip(starts, ends)):
+        i = cols["current_a"][a:b]
+        agg["time_s"][j] = t[a]
+        agg["module_temp_c"][j] = cols["module_temp_c"][a]
+        agg["inlet_temp_c"][j] = cols["inlet_temp_c"][a]
+        agg["current_a"][j] = math.copysign(math.sqrt(float(np.mean(i * i))), float(np.mean(i)))
+        agg["velocity_mps"][j] = float(np.mean(cols["velocity_mps"][a:b]))
+    return agg
+
+
+def load_run(path: str | Path, sample_s: float = 1.0, dbc: str | Path | None = None):
+    """A Recording from a run folder (MIL timeseries.csv, HIL plant.csv, else its bus log), a CSV
+    file, or a bus log (``.log`` candump, ``.asc``, ``.blf``, ``.trc``, ``.mf4``) decoded with ``dbc``.
+
+    Rows faster than ``sample_s`` are aggregated per interval (:func:`_aggregate`)."""
+    from dbc.buslog import FORMATS, find_bus_log
+    from ecu_ctrl.identification import Recording
+
+    path = Path(path)
+    if path.is_dir():
+        for name in ("timeseries.csv", "plant.csv"):
+            if (path / name).is_file():
+                path = path / name
+                break
+        else:
+            try:
+                path = find_bus_log(path)
+            except ConfigError:
+                raise ConfigError(f"{path}: no timeseries.csv (MIL), plant.csv (HIL) or bus log "
+                                  f"(bus{', bus'.join(FORMATS)}) in the run folder") from None
+    suffix = path.suffix.lower()
+    if suffix not in (*RECORDING_SUFFIXES, *FORMATS):
+        raise ConfigError(f"{path}: unknown recording type {suffix or '(no suffix)'!r} (allowed: "
+                          f"{', '.join((*RECORDING_SUFFIXES, *FORMATS))})")
+    cols = _load_csv_columns(path) if suffix == ".csv" else load_bus_log(path, dbc)
+    cols = _aggregate(cols, sample_s)
+    try:
+        return Recording(*(cols[c] for c in COLUMNS))
+    except ValueError as exc:           # Recording's own checks (monotonic time, finite values)
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def run_from_recording(src: Path, out_dir: Path, fit_m: bool = False, verbose: bool = True,
-                       fit_a3: bool = False) -> dict:
-    """Fit the control model to a recorded run; writes control_model.yaml + identification.json."""
+                       fit_a3: bool = False, dbc: str | Path | None = None) -> dict:
+    """Fit the control model to a recorded run (CSV or bus log); writes control_model.yaml +
+    identification.json."""
     from ecu_ctrl import identification as ident
 
-    rec = load_run(src)
+    rec = load_run(src, dbc=dbc)
     res = ident.fit_control_model(rec, "three", fit_m=fit_m, fix=() if fit_a3 else ("a3",))
     out_dir.mkdir(parents=True, exist_ok=True)
     res.params.save(out_dir / "control_model.yaml")
@@ -359,7 +458,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/identification", help="output folder")
     ap.add_argument("--parameters", default="public", choices=("public", "thesis"),
                     help="plant parameter set to identify against (default public)")
-    ap.add_argument("--from", dest="source", metavar="RUN", help="fit to a recorded run (folder or CSV) instead")
+    ap.add_argument("--from", dest="source", metavar="RUN",
+                    help="fit to a recorded run instead: a run folder, a CSV, or a bus log (.log candump, .asc, .blf, "
+                         ".trc, .mf4) decoded with --dbc")
+    ap.add_argument("--dbc", metavar="FILE", help="DBC to decode a bus log with (default dbc/btms.dbc)")
     ap.add_argument("--v-min", type=float, default=DEFAULT_V_RANGE[0], help="excitation: lowest fan level (m/s)")
     ap.add_argument("--v-max", type=float, default=DEFAULT_V_RANGE[1], help="excitation: highest fan level (m/s)")
     ap.add_argument("--seed", type=int, default=1)
@@ -373,7 +475,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     if args.source:
-        run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m, fit_a3=args.fit_a3)
+        run_from_recording(Path(args.source), Path(args.out), fit_m=args.fit_m, fit_a3=args.fit_a3, dbc=args.dbc)
     else:
         run_identification(Path(args.out), PlantConfig(parameters=args.parameters, initial_soc=0.85),
                            args.seed, args.fit_m, (args.v_min, args.v_max), fit_a3=args.fit_a3,

@@ -167,3 +167,43 @@ def export_mdf(run: str | Path, out: str | Path, dbc: str | Path | None = None,
             decoded.save(str(out), overwrite=True)
             decoded.close()
     return {"log": str(log), "out": str(out), "frames": frames, "signals": n_signals}
+
+
+class DecodedLog:
+    """The frames of a bus log that the DBC's receiver checks accept, decoded to physical values.
+
+    Every frame goes through :class:`dbc.codec.MessageMonitor` (DLC, CRC, counter, ranges), as
+    a receiving node would check it, so a corrupted or spoofed frame in a log never becomes
+    data.  ``realtime_factor``: the rate the log was recorded at (the receiver's timeouts and
+    its window for repeated frames shrink with it, as on the rig).  ``frames`` are ``(bus
+    timestamp, message name, {signal: value})`` in log order; ``read`` counts every frame of
+    the file, ``rejected`` the ones the checks refused by reason.
+    """
+
+    def __init__(self, path: str | Path, db=None, *, realtime_factor: float = 1.0, where: str | None = None):
+        from .codec import MessageMonitor
+
+        path = Path(path)
+        where = where or str(path)
+        problem = bus_log_problem(path)
+        if problem:
+            raise ConfigError(f"{where}: {problem}")
+        if not path.is_file():
+            raise ConfigError(f"{where}: no such bus log")
+        monitor = MessageMonitor(None, db, realtime_factor=realtime_factor)
+        self.path, self.read, self.frames = path, 0, []
+        self.rejected: dict[str, int] = {}
+        try:
+            for msg in can.LogReader(str(path)):
+                self.read += 1
+                res = monitor.check_message(msg)
+                if res.accepted:
+                    self.frames.append((float(msg.timestamp), res.message, res.values))
+                elif res.reason != "repeated":
+                    self.rejected[res.reason] = self.rejected.get(res.reason, 0) + 1
+        except ValueError as exc:       # python-can's readers: a line or block they cannot parse
+            raise ConfigError(f"{where}: not a readable {FORMATS[path.suffix.lower()]} log "
+                              f"({exc})") from None
+
+    def count(self, name: str) -> int:
+        return sum(1 for f in self.frames if f[1] == name)
