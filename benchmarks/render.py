@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/render.py            # rewrite both READMEs from the committed JSON
     .venv/bin/python benchmarks/render.py --check    # exit 1 if a README differs from what the JSON renders
 
-Inputs: benchmarks/results.json (``bench_nmpc.py --json``) and benchmarks/hil_results.json
-(``hil_numbers.py --json``).  Each README keeps its text; only the parts between
+Inputs: benchmarks/results.json (``bench_nmpc.py --json``), benchmarks/hil_results.json
+(``hil_numbers.py --json``) and benchmarks/hil_experiment.json (``hil_experiment.py --json``:
+README.md's block ``hil-experiment``).  Each README keeps its text; only the parts between
 ``<!-- bench:begin NAME -->`` and ``<!-- bench:end NAME -->`` are generated.  Nothing here
 measures anything, so the output is a pure function of the JSON (tests/test_bench_numbers.py
 checks the committed READMEs against it).
@@ -24,6 +25,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results.json"
 HIL_RESULTS = HERE / "hil_results.json"
+EXPERIMENT_RESULTS = HERE / "hil_experiment.json"
 BENCH_README = HERE / "README.md"
 MAIN_README = ROOT / "README.md"
 
@@ -328,6 +330,62 @@ def rendered(bench, hil) -> dict[Path, str]:
     return out
 
 
+# ------------------------------------------------------------------ the thesis's HIL experiment (hil_experiment.py)
+_WHERE = {"vm": "VM, SocketCAN vcan0", "host": "host, udp_multicast (netns)"}
+
+
+def _ms(x):
+    return "-" if x is None else (f"{x:.3f}" if x < 10 else f"{x:.0f}")
+
+
+def block_hil_experiment(exp) -> str:
+    """README.md's table of the thesis's HIL experiment, from benchmarks/hil_experiment.json."""
+    if not exp or not exp.get("runs"):
+        return "(not measured yet: run benchmarks/hil_experiment.py --json benchmarks/hil_experiment.json)"
+    head = ["run", "where, bus", "cycle, span", "real time", "peak T HIL / MIL [°C]", "max abs dT [K]",
+            "fan effort HIL / MIL [m²/s]", "turnaround min / p50 / p99 / max [ms]", "round trip p50 / p99 [ms]",
+            "overruns plant / ECU", "ECU samples without measurements", "load avg 1 min, start → end"]
+    rows = []
+    for r in exp["runs"]:
+        h, m, c = r["hil"], r["mil"], r["comparison"]
+        span = f"{r['cycle']}, {r['duration_s']:.0f} s" + (" (window)" if r.get("window_s") else "")
+        step = f"{r['plant_step_s'] * 1e3:g} ms step"
+        qemu = r.get("qemu_running", 0)         # counted before and after our own VM: other VMs
+        load = f"{r['load_start'][0]:.1f} → {r['load_end'][0]:.1f}" + (f", {qemu} other VM" if qemu > 0 else "")
+        rows.append([f"`{r['id']}`", _WHERE[r["where"]], span, f"{r['realtime_factor']:g}×, {step}",
+                     f"{h['peak_temp_c']:.2f} / {m['peak_temp_c']:.2f}", f"{c['max_abs_temp_diff_k']:.1e}",
+                     f"{h['fan_effort_m2ps']:.4g} / {m['fan_effort_m2ps']:.4g}",
+                     " / ".join(_ms(h[k]) for k in ("turnaround_min_ms", "turnaround_p50_ms", "turnaround_p99_ms",
+                                                    "turnaround_max_ms")),
+                     f"{_ms(h['round_trip_p50_ms'])} / {_ms(h['round_trip_p99_ms'])}",
+                     f"{h['plant_overruns']} of {h['plant_steps']} / {h['ecu_overruns']}",
+                     str(h.get("meas_invalid_steps", "-")), load])
+    th = exp["thesis_turnaround"]
+    text = (f"The thesis, {th['where']}: \"{th['quote']}\" Turnaround here (the solver's wall time per "
+            f"controller step, over the samples it solved):")
+    for where, label in (("host", "on the host"), ("vm", "in the VM (TCG, 1 vCPU, python ~20× slower)")):
+        rs = [r for r in exp["runs"] if r["where"] == where]
+        if not rs:
+            continue
+        lo = min(r["hil"]["turnaround_min_ms"] for r in rs)
+        hi = max(r["hil"]["turnaround_max_ms"] for r in rs)
+        above = sum(r["hil"]["turnaround_above_1ms"] for r in rs)
+        total = sum(r["hil"]["turnaround_samples"] for r in rs)
+        ecu = sum(r["hil"]["ecu_overruns"] for r in rs)
+        text += f" {label} {lo:.3f} ms to {hi:.3f} ms, {above} of {total} steps above 1 ms, {ecu} ECU overruns;"
+    text = text.rstrip(";") + " (an ECU overrun: a sample's command sent after the next sample began)."
+    host = exp["host"]
+    text += (f" Host: {host['cpus']} CPUs shared with other work, python {host['python']}; every run's "
+             f"command is `{exp['runs'][0]['command'].split(' --only')[0]} --only ID --json "
+             f"benchmarks/hil_experiment.json`.")
+    return "\n".join(_table(head, rows)) + "\n\n" + wrap(text)
+
+
+def rendered_experiment(text: str, exp) -> str:
+    """README.md with its ``hil-experiment`` block rendered from ``exp``."""
+    return replace_block(text, "hil-experiment", block_hil_experiment(exp), str(MAIN_README))
+
+
 def load_json(path: Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -336,13 +394,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=RESULTS)
     ap.add_argument("--hil", type=Path, default=HIL_RESULTS)
+    ap.add_argument("--experiment", type=Path, default=EXPERIMENT_RESULTS)
     ap.add_argument("--check", action="store_true", help="exit 1 if a README is not what the JSON renders")
     args = ap.parse_args(argv)
     bench = load_json(args.results)
     if bench is None:
         raise SystemExit(f"{args.results}: missing (run benchmarks/bench_nmpc.py --json {args.results})")
     drift = []
-    for path, text in rendered(bench, load_json(args.hil)).items():
+    texts = rendered(bench, load_json(args.hil))
+    texts[MAIN_README] = rendered_experiment(texts[MAIN_README], load_json(args.experiment))
+    for path, text in texts.items():
         if path.read_text() != text:
             drift.append(path)
             if not args.check:
