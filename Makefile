@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: install demo test test-host test-vcan lint vm-setup bench bench-quick clean
+.PHONY: install demo test test-host test-vcan lint vm-setup bench bench-quick bench-hil-experiment clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,11 @@ test-vcan: install
 bench: install
 	$(PY) benchmarks/bench_nmpc.py --json benchmarks/results.json
 	$(PY) benchmarks/hil_numbers.py --json benchmarks/hil_results.json
+	$(PY) benchmarks/render.py
+
+## the thesis's HIL experiment (VM on a real vcan0 at 1x, host at speed; ~40 min), then the README table
+bench-hil-experiment: install vm-setup
+	$(PY) benchmarks/hil_experiment.py --json benchmarks/hil_experiment.json
 	$(PY) benchmarks/render.py
 
 bench-quick: install

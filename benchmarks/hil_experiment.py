@@ -41,7 +41,9 @@ RUNS = ROOT / "runs" / "hil_experiment"
 VM = ROOT / "launch_scripts" / "vcan-vm"
 RUN_HIL = ROOT / "launch_scripts" / "run-hil"
 #: the thesis, section 5.2.2 (and the abstract and chapter 6 say the same)
-THESIS_TURNAROUND = dict(min_ms=0.01, max_ms=1.0, where="section 5.2.2 (HIL Results, Figs. 5.21-5.23)",
+THESIS_TURNAROUND = dict(min_ms=0.01, max_ms=1.0,
+                         where="section 5.2.2 HIL Results, the paragraph that introduces Figs. 5.21-5.23 (the "
+                               "abstract and chapter 6 repeat it; the thesis's text here has no page numbers)",
                          quote="The observed turnaround time, varying between 10μs to 1ms, verifies the "
                                "performance of the predictive controller.")
 #: id -> (packaged scenario, where, real-time factor, duration_s (0 = whole), plant step (None = scenario's))
@@ -51,6 +53,7 @@ RUNS_PLAN = {
     "host_udds": ("hil_udds_adaptive_cgmres", "host", 10.0, 0.0, None),
     "host_us06": ("hil_us06_adaptive_cgmres", "host", 10.0, 0.0, None),
     "host_calgary_vancouver": ("hil_calgary_vancouver_adaptive_cgmres", "host", 100.0, 0.0, 0.1),
+    "host_calgary_vancouver_50x": ("hil_calgary_vancouver_adaptive_cgmres", "host", 50.0, 0.0, 0.1),
 }
 KEEP_HIL = ("peak_temp_c", "fan_effort_m2ps", "time_above_limit_s", "closed_loop_cost", "turnaround_mean_ms",
             "turnaround_p50_ms", "turnaround_p99_ms", "turnaround_max_ms", "round_trip_p50_ms", "round_trip_p99_ms",
@@ -59,6 +62,10 @@ KEEP_HIL = ("peak_temp_c", "fan_effort_m2ps", "time_above_limit_s", "closed_loop
 KEEP_MIL = ("peak_temp_c", "fan_effort_m2ps", "time_above_limit_s", "closed_loop_cost", "turnaround_mean_ms",
             "turnaround_p50_ms", "turnaround_p99_ms", "turnaround_max_ms", "samples")
 VM_RETRIES = 3          # a guest that failed before the command ran (exit 125) is booted again
+
+
+class RunFailed(RuntimeError):
+    """One experiment did not produce a report (the others still run)."""
 
 
 def _load() -> list[float]:
@@ -112,11 +119,11 @@ def record_in_vm(yaml_path: Path, out: Path, timeout_s: int) -> dict:
         if rc == 0:
             return {"vm_attempts": attempt}
         if rc != 125:
-            raise SystemExit(f"hil_experiment: the VM run of {yaml_path.name} failed (exit {rc}); see above")
+            raise RunFailed(f"the VM run of {yaml_path.name} failed (exit {rc}); see above")
         print(f"hil_experiment: the guest failed before the command ran (attempt {attempt}); retrying in 30 s",
               flush=True)
         time.sleep(30)
-    raise SystemExit(f"hil_experiment: the VM did not start the run of {yaml_path.name} in {VM_RETRIES} attempts")
+    raise RunFailed(f"the VM did not start the run of {yaml_path.name} in {VM_RETRIES} attempts")
 
 
 def _prebuild_fast_nmpc() -> None:
@@ -138,6 +145,17 @@ def turnaround_extremes_ms(out: Path) -> dict:
             "turnaround_above_1ms": int(np.sum(ta > 1e-3))}
 
 
+def plant_lag_s(out: Path, rtf: float) -> dict:
+    """How far the plant fell behind its schedule (wall time of a row minus its plant time / rtf,
+    from the first row): a plant that overruns catches up by running its steps back to back."""
+    from btms_hil.hil import read_csv
+
+    p = read_csv(out / "plant.csv")
+    lag = p["wall_s"] - p["time_s"] / rtf
+    lag = lag - lag[0]
+    return {"plant_lag_max_s": float(lag.max()), "plant_lag_final_s": float(lag[-1])}
+
+
 def record(run_id: str, vm_timeout_s: int) -> dict:
     """Run one experiment into its folder; its timing and load go to ``experiment_run.json`` there."""
     yaml_path, _scn = scenario_file(run_id)
@@ -156,7 +174,7 @@ def record(run_id: str, vm_timeout_s: int) -> dict:
         rc = _run([py, "-m", "btms_hil.cli", "hil", yaml_path, "--netns", "--out", out, "--force", "--quiet"])
         load_mid, qemu_after = _load(), _qemu_count()
     if rc:
-        raise SystemExit(f"hil_experiment: {run_id} failed (exit {rc}); the run folder is {out}")
+        raise RunFailed(f"{run_id} failed (exit {rc}); the run folder is {out}")
     meta = dict(wall_s=time.perf_counter() - t0, load_start=load_start, load_after_record=load_mid,
                 load_end=_load(), qemu_running=max(qemu_before, qemu_after),
                 measured_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **extra)
@@ -178,7 +196,8 @@ def extract(run_id: str) -> dict:
                 plant_step_s=scn.plant.step_s, sample_s=scn.command_period_s, bus=rep["run"]["bus"],
                 mode=rep["run"]["mode"], controller=dict(scn.controller),
                 guest_load=run.get("host_load") if where == "vm" else None, **meta,
-                hil={**{k: rep["hil"].get(k) for k in KEEP_HIL}, **turnaround_extremes_ms(out)},
+                hil={**{k: rep["hil"].get(k) for k in KEEP_HIL}, **turnaround_extremes_ms(out),
+                     **plant_lag_s(out, rtf)},
                 mil={k: rep["mil"].get(k) for k in KEEP_MIL}, comparison=rep["comparison"],
                 bus_log_ok=rep["bus_log_ok"], bus_log_problems=rep.get("bus_log_problems", []))
 
@@ -196,9 +215,15 @@ def main(argv=None) -> int:
     data.update(schema=1, thesis_turnaround=THESIS_TURNAROUND,
                 host=dict(machine=platform.machine(), cpus=os.cpu_count(), python=platform.python_version()))
     runs = {r["id"]: r for r in data.get("runs", [])}
+    failed = []
     for run_id in ids:
-        if not args.reuse:
-            record(run_id, args.vm_timeout)
+        try:
+            if not args.reuse:
+                record(run_id, args.vm_timeout)
+        except RunFailed as exc:
+            print(f"hil_experiment: {exc}", file=sys.stderr, flush=True)
+            failed.append(run_id)
+            continue
         r = extract(run_id)
         runs[run_id] = r
         h, m, c = r["hil"], r["mil"], r["comparison"]
@@ -216,7 +241,10 @@ def main(argv=None) -> int:
             args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False, default=str) + "\n")
     if args.json:
         print(f"# written to {args.json}")
-    return 0
+    if failed:
+        print(f"hil_experiment: failed: {', '.join(failed)} (their previous numbers, if any, are kept)",
+              file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -342,24 +342,27 @@ def block_hil_experiment(exp) -> str:
     """README.md's table of the thesis's HIL experiment, from benchmarks/hil_experiment.json."""
     if not exp or not exp.get("runs"):
         return "(not measured yet: run benchmarks/hil_experiment.py --json benchmarks/hil_experiment.json)"
-    head = ["run", "where, bus", "cycle, span", "real time", "peak T HIL / MIL [°C]", "max abs dT [K]",
-            "fan effort HIL / MIL [m²/s]", "turnaround min / p50 / p99 / max [ms]", "round trip p50 / p99 [ms]",
-            "overruns plant / ECU", "ECU samples without measurements", "load avg 1 min, start → end"]
-    rows = []
+    head1 = ["run", "where, bus", "cycle, span", "real time, plant step", "peak T HIL / MIL [°C]",
+             "max abs T_HIL - T_MIL [K]", "fan effort ∫V²dt HIL / MIL [m²/s]"]
+    head2 = ["run", "turnaround min / p50 / p99 / max [ms]", "round trip p50 / p99 [ms]", "overruns plant / ECU",
+             "plant behind schedule, max [s]", "ECU samples without measurements", "load avg 1 min, start → end"]
+    rows1, rows2 = [], []
     for r in exp["runs"]:
         h, m, c = r["hil"], r["mil"], r["comparison"]
         span = f"{r['cycle']}, {r['duration_s']:.0f} s" + (" (window)" if r.get("window_s") else "")
-        step = f"{r['plant_step_s'] * 1e3:g} ms step"
         qemu = r.get("qemu_running", 0)         # counted before and after our own VM: other VMs
         load = f"{r['load_start'][0]:.1f} → {r['load_end'][0]:.1f}" + (f", {qemu} other VM" if qemu > 0 else "")
-        rows.append([f"`{r['id']}`", _WHERE[r["where"]], span, f"{r['realtime_factor']:g}×, {step}",
-                     f"{h['peak_temp_c']:.2f} / {m['peak_temp_c']:.2f}", f"{c['max_abs_temp_diff_k']:.1e}",
-                     f"{h['fan_effort_m2ps']:.4g} / {m['fan_effort_m2ps']:.4g}",
-                     " / ".join(_ms(h[k]) for k in ("turnaround_min_ms", "turnaround_p50_ms", "turnaround_p99_ms",
-                                                    "turnaround_max_ms")),
-                     f"{_ms(h['round_trip_p50_ms'])} / {_ms(h['round_trip_p99_ms'])}",
-                     f"{h['plant_overruns']} of {h['plant_steps']} / {h['ecu_overruns']}",
-                     str(h.get("meas_invalid_steps", "-")), load])
+        rows1.append([f"`{r['id']}`", _WHERE[r["where"]], span,
+                      f"{r['realtime_factor']:g}×, {r['plant_step_s'] * 1e3:g} ms",
+                      f"{h['peak_temp_c']:.2f} / {m['peak_temp_c']:.2f}", f"{c['max_abs_temp_diff_k']:.1e}",
+                      f"{h['fan_effort_m2ps']:.4g} / {m['fan_effort_m2ps']:.4g}"])
+        rows2.append([f"`{r['id']}`",
+                      " / ".join(_ms(h[k]) for k in ("turnaround_min_ms", "turnaround_p50_ms", "turnaround_p99_ms",
+                                                     "turnaround_max_ms")),
+                      f"{_ms(h['round_trip_p50_ms'])} / {_ms(h['round_trip_p99_ms'])}",
+                      f"{h['plant_overruns']} of {h['plant_steps']} / {h['ecu_overruns']}",
+                      f"{h['plant_lag_max_s']:.2f}" if "plant_lag_max_s" in h else "-",
+                      str(h.get("meas_invalid_steps", "-")), load])
     th = exp["thesis_turnaround"]
     text = (f"The thesis, {th['where']}: \"{th['quote']}\" Turnaround here (the solver's wall time per "
             f"controller step, over the samples it solved):")
@@ -372,13 +375,17 @@ def block_hil_experiment(exp) -> str:
         above = sum(r["hil"]["turnaround_above_1ms"] for r in rs)
         total = sum(r["hil"]["turnaround_samples"] for r in rs)
         ecu = sum(r["hil"]["ecu_overruns"] for r in rs)
-        text += f" {label} {lo:.3f} ms to {hi:.3f} ms, {above} of {total} steps above 1 ms, {ecu} ECU overruns;"
+        missed = [r["id"] for r in rs if r["hil"]["turnaround_max_ms"] >= 1e3 * r["sample_s"] / r["realtime_factor"]]
+        verdict = (f"the solver missed its deadline (the wall sample period) in {', '.join(missed)}" if missed
+                   else "every solve within its deadline (the wall sample period)")
+        text += (f" {label} {lo:.3f} ms to {hi:.3f} ms, {above} of {total} steps above 1 ms, {verdict}, "
+                 f"{ecu} ECU overruns;")
     text = text.rstrip(";") + " (an ECU overrun: a sample's command sent after the next sample began)."
     host = exp["host"]
     text += (f" Host: {host['cpus']} CPUs shared with other work, python {host['python']}; every run's "
              f"command is `{exp['runs'][0]['command'].split(' --only')[0]} --only ID --json "
              f"benchmarks/hil_experiment.json`.")
-    return "\n".join(_table(head, rows)) + "\n\n" + wrap(text)
+    return "\n".join(_table(head1, rows1)) + "\n\n" + "\n".join(_table(head2, rows2)) + "\n\n" + wrap(text)
 
 
 def rendered_experiment(text: str, exp) -> str:
