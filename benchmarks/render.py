@@ -345,7 +345,8 @@ def block_hil_experiment(exp) -> str:
     head1 = ["run", "where, bus", "cycle, span", "real time, plant step", "peak T HIL / MIL [°C]",
              "max abs T_HIL - T_MIL [K]", "fan effort ∫V²dt HIL / MIL [m²/s]"]
     head2 = ["run", "turnaround min / p50 / p99 / max [ms]", "round trip p50 / p99 [ms]", "overruns plant / ECU",
-             "plant behind schedule, max [s]", "ECU samples without measurements", "load avg 1 min, start → end"]
+             "plant behind schedule, max [s]", "ECU samples without measurements", "bus log check",
+             "load avg 1 min, start → end"]
     rows1, rows2 = [], []
     for r in exp["runs"]:
         h, m, c = r["hil"], r["mil"], r["comparison"]
@@ -362,7 +363,9 @@ def block_hil_experiment(exp) -> str:
                       f"{_ms(h['round_trip_p50_ms'])} / {_ms(h['round_trip_p99_ms'])}",
                       f"{h['plant_overruns']} of {h['plant_steps']} / {h['ecu_overruns']}",
                       f"{h['plant_lag_max_s']:.2f}" if "plant_lag_max_s" in h else "-",
-                      str(h.get("meas_invalid_steps", "-")), load])
+                      str(h.get("meas_invalid_steps", "-")),
+                      "valid" if r["bus_log_ok"]
+                      else f"not valid: {len(r['bus_log_problems'])} problems (JSON bus_log_problems)", load])
     th = exp["thesis_turnaround"]
     text = (f"The thesis, {th['where']}: \"{th['quote']}\" Turnaround here (the solver's wall time per "
             f"controller step, over the samples it solved):")
