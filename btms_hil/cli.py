@@ -102,6 +102,12 @@ def cmd_identify(args) -> int:
     return identify_main(args.rest)
 
 
+def cmd_identify_load(args) -> int:
+    from .identify_load import main as identify_load_main
+
+    return identify_load_main(args.rest)
+
+
 def cmd_calibrate(args) -> int:
     from .calibrate import main as calibrate_main
 
@@ -169,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("ecu", cmd_ecu, "the ECU process alone"),
             ("sweep", cmd_sweep, "run a set of scenarios and print the table of thesis Table 5.1"),
             ("identify", cmd_identify, "identify the control-oriented model against the high-fidelity plant"),
+            ("identify-load", cmd_identify_load, "fit the ECU's load model (trip preview) to the plant's record"),
             ("demo", cmd_demo, "the short HIL demo on the embedded defaults"),
             ("calibrate", cmd_calibrate, "re-derive the 'thesis' plant parameter set from eq. 3.21"),
             ("findings", cmd_findings, "run the thesis's findings against their baselines; findings.json + table"),
@@ -186,7 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: sub-commands whose own argument parser reads everything after the sub-command's name
 PASSTHROUGH = {"hil": cmd_hil, "plant": cmd_plant, "ecu": cmd_ecu, "sweep": cmd_sweep,
-               "identify": cmd_identify, "demo": cmd_demo, "export-fmu": cmd_export_fmu,
+               "identify": cmd_identify, "identify-load": cmd_identify_load, "demo": cmd_demo,
+               "export-fmu": cmd_export_fmu,
                "export-mdf": cmd_export_mdf, "campaign": cmd_campaign,
                "calibrate": cmd_calibrate, "findings": cmd_findings, "test": cmd_test}
 

@@ -6,6 +6,11 @@ Two kinds of provider with one interface (``window`` and ``observe``):
   power) profile, known in advance.  This is the thesis's assumption (section 4.2.3:
   "the load current prediction (up to N_P time steps ahead)").  The orchestration layer
   hands the ECU a CSV of it (``from_csv``).
+* ``BusPreview`` -- the trip information on the vehicle bus (TRIP_PREVIEW: speed, grade and
+  odometer now; TRIP_HORIZON: an ADASIS-style electronic horizon, expected speed and grade at
+  positions ahead) turned into a current profile by the ECU's identified load model
+  (``ecu_ctrl.load_model``).  Beyond the farthest horizon point the window is flagged
+  (``outside``) and continued by persistence of the last predicted value.
 * Realistic predictors that only know the past: ``PersistencePreview`` (the latest
   measured value held over the horizon) and ``SmoothedPreview`` (an exponentially
   weighted mean).  Running the same NMPC with both measures the value of prediction.
@@ -263,3 +268,115 @@ def make_preview(spec: dict | None, profile_csv: str | Path | None = None):
             raise ValueError(f"preview (smoothed): unknown key(s) {sorted(bad)} (allowed: {sorted(allowed)})")
         return SmoothedPreview(**spec)
     raise ValueError(f"preview.mode = {mode!r} is out of range (allowed: perfect | persistence | smoothed)")
+
+
+TRIP_MESSAGES = ("TRIP_PREVIEW", "TRIP_HORIZON")
+
+
+class BusPreview:
+    """The NMPC's preview from the trip frames on the bus and the ECU's load model.
+
+    State: the latest TRIP_PREVIEW (speed, grade, odometer) and every TRIP_HORIZON point
+    received (position -> speed, grade) still ahead of the odometer; points behind are dropped.
+    A window is built from position to time: the profile nodes are (odometer, speed now, grade
+    now) followed by the horizon points ahead; between two nodes the vehicle accelerates
+    uniformly, so a segment of length ds from v0 to v1 lasts 2 ds / (v0 + v1) (finite from a
+    standstill; the sum is floored at 2 * ``min_speed_mps``) with a = (v1 - v0) / dt, and the
+    grade is linear in time over the segment.  The profile is sampled at sub-sample midpoints
+    (``resolution_s``, at most 1 s like the plant's trip profile), the load model gives the
+    cell current there, and each controller sample gets the RMS over its sub-samples (the
+    preview's definition, module doc).
+
+    What an electronic horizon cannot say: stops.  A horizon point carries the speed expected
+    at a position, not how long the vehicle stands there, so a stop ahead shows as a slow point
+    and a standstill is predicted to end (the vehicle accelerates towards the next point).
+
+    Beyond the farthest horizon point the horizon says nothing: those samples are FLAGGED
+    (``outside`` is True for the window, ``outside_from`` is the first such sample) and
+    continued conservatively by persistence of the last predicted value (cruise at the last
+    point's speed and grade, a = 0), never by silently holding a stale prediction of time.
+    Before the first TRIP_PREVIEW the whole window is flagged and holds the last measured
+    current (``observe``), like ``PersistencePreview``.
+    """
+
+    trip_messages = TRIP_MESSAGES
+    outside_note = "beyond the farthest horizon point: the last predicted value persists"
+
+    def __init__(self, load_model, *, min_speed_mps: float = 0.5, resolution_s: float = 1.0):
+        if not (math.isfinite(min_speed_mps) and min_speed_mps > 0):
+            raise ValueError(f"BusPreview min_speed_mps = {min_speed_mps!r} is out of range (allowed: > 0)")
+        if not (math.isfinite(resolution_s) and resolution_s > 0):
+            raise ValueError(f"BusPreview resolution_s = {resolution_s!r} is out of range (allowed: > 0)")
+        self.model = load_model
+        self.min_speed_mps, self.resolution_s = float(min_speed_mps), float(resolution_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._now: tuple[float, float, float] | None = None     # speed m/s, grade (rise/run), odometer m
+        self._points: dict[float, tuple[float, float]] = {}     # position m -> (speed m/s, grade)
+        self._measured_a = 0.0
+        self.outside = False
+        self.outside_from = 0
+        self.covered_s = 0.0                                    # time the last window's horizon covered
+        self.frames = 0
+
+    def on_frame(self, name: str, values: dict) -> None:
+        """One accepted trip frame (decoded signals)."""
+        self.frames += 1
+        if name == "TRIP_PREVIEW":
+            self._now = (float(values["VehicleSpeed"]), float(values["RoadGrade"]) / 100.0,
+                         float(values["TripOdometer"]))
+        elif name == "TRIP_HORIZON":
+            self._points[float(values["HorizonPosition"])] = (float(values["HorizonSpeed"]),
+                                                              float(values["HorizonGrade"]) / 100.0)
+
+    def observe(self, time_s: float, current_a: float | None = None,
+                traction_power_w: float | None = None) -> None:
+        if current_a is not None and math.isfinite(current_a):
+            self._measured_a = abs(float(current_a))
+
+    def _nodes(self):
+        v0, g0, odo = self._now
+        for pos in [p for p in self._points if p <= odo]:
+            del self._points[pos]                               # passed: no longer ahead
+        ahead = sorted(self._points)
+        s = np.array([odo, *ahead])
+        v = np.array([v0, *(self._points[p][0] for p in ahead)])
+        g = np.array([g0, *(self._points[p][1] for p in ahead)])
+        return s, v, g
+
+    def profile(self, tau_s: np.ndarray):
+        """(speed, acceleration, grade, inside) at times ``tau_s`` from now (the window's
+        profile; ``inside`` False beyond the farthest horizon point)."""
+        s, v, g = self._nodes()
+        ds = np.diff(s)
+        dt = 2.0 * ds / np.maximum(v[:-1] + v[1:], 2.0 * self.min_speed_mps)
+        acc = np.divide(v[1:] - v[:-1], dt, out=np.zeros_like(dt), where=dt > 0)
+        t_nodes = np.concatenate([[0.0], np.cumsum(dt)])
+        self.covered_s = float(t_nodes[-1])
+        inside = tau_s < t_nodes[-1]
+        if ds.size == 0:
+            return np.full_like(tau_s, v[-1]), np.zeros_like(tau_s), np.full_like(tau_s, g[-1]), inside
+        j = np.clip(np.searchsorted(t_nodes, tau_s, side="right") - 1, 0, ds.size - 1)
+        tau = tau_s - t_nodes[j]
+        frac = np.clip(tau / dt[j], 0.0, 1.0)
+        speed = np.where(inside, np.maximum(v[j] + acc[j] * tau, 0.0), v[-1])
+        accel = np.where(inside, acc[j], 0.0)
+        grade = np.where(inside, g[j] + (g[j + 1] - g[j]) * frac, g[-1])
+        return speed, accel, grade, inside
+
+    def window(self, time_s: float, n: int, sample_s: float) -> Preview:
+        _validate_n_dt(n, sample_s)
+        n = int(n)
+        if self._now is None:                                   # no trip information yet
+            self.outside, self.outside_from, self.covered_s = n > 0, 0, 0.0
+            return Preview(current_a=np.full(n, self._measured_a), traction_power_w=np.zeros(n))
+        m = max(1, int(math.ceil(sample_s / self.resolution_s - 1e-9)))
+        tau = (np.arange(n * m) + 0.5) * (sample_s / m)
+        speed, accel, grade, inside = self.profile(tau)
+        cur = self.model.current_a(speed, accel, grade)
+        rms = np.sqrt(np.mean(np.square(cur).reshape(n, m), axis=1)) if n else np.zeros(0)
+        full = inside.reshape(n, m).all(axis=1) if n else np.zeros(0, bool)
+        self.outside_from = int(np.argmin(full)) if n and not full.all() else n
+        self.outside = self.outside_from < n
+        return Preview(current_a=rms, traction_power_w=np.zeros(n))

@@ -29,7 +29,8 @@ from .nmpc_config import NmpcConfig, PhevScore
 from .pid import ANTI_WINDUP
 
 FAST_SOLVERS = ("fast", "rti", "cgmres")
-PREVIEW_MODES = ("perfect", "persistence", "smoothed")
+PREVIEW_MODES = ("perfect", "persistence", "smoothed", "bus")
+DEFAULT_LOAD_MODEL = "load_model_thesis"
 CONTROL_MODEL_DIR = Path(__file__).resolve().parent / "data"
 
 
@@ -43,11 +44,22 @@ class PreviewConfig:
     tau_s: float | None = spec(None, range=(0.0, 1e5), open_range=(True, False), doc="smoothed only")
     initial_current_a: float = spec(0.0, range=(-1000.0, 1000.0))
     initial_traction_power_w: float = spec(0.0, range=(-1e6, 1e6))
+    load_model: str | None = spec(None, doc="bus only: a packaged load model (ecu_ctrl/data), default "
+                                            + DEFAULT_LOAD_MODEL)
 
     def check(self) -> None:
         if self.mode == "perfect" and (self.tau_s is not None or self.initial_current_a
                                        or self.initial_traction_power_w):
             raise ConfigError("mode: perfect takes no other keys (allowed: mode)")
+        if self.mode == "bus" and (self.tau_s is not None or self.initial_current_a
+                                   or self.initial_traction_power_w):
+            raise ConfigError("mode: bus takes no other keys (allowed: mode, load_model)")
+        if self.load_model is not None:
+            if self.mode != "bus":
+                raise ConfigError(f"load_model: applies to mode bus only (mode is {self.mode})")
+            from .load_model import load_model_path
+
+            load_model_path(self.load_model)        # a packaged name that exists
         if self.mode != "smoothed" and self.tau_s is not None:
             raise ConfigError(f"tau_s: applies to mode smoothed only (mode is {self.mode})")
 
@@ -92,7 +104,9 @@ class PidConfig(PhevScore):
 
 @dataclass(frozen=True)
 class NmpcControllerConfig(NmpcConfig):
-    preview: str | PreviewConfig = spec("perfect", doc="perfect | persistence | smoothed, or a mapping")
+    preview: str | PreviewConfig = spec("perfect", doc="perfect (the trip-prediction CSV) | persistence | "
+                                                       "smoothed | bus (TRIP_PREVIEW/TRIP_HORIZON frames and "
+                                                       "the load model), or a mapping")
     backend: str | None = spec(None, choices=(None, "auto", "c", "python"), doc="fast solvers: kernel")
     gmres_kmax: int | None = spec(None, range=(1, 1000), doc="cgmres: Krylov dimension")
     dummy_weight: float | None = spec(None, range=(0.0, None), open_range=(True, False))
@@ -130,6 +144,9 @@ class EvNmpcControllerConfig(EvNmpcConfig):
     def check(self) -> None:
         super().check()
         _check_preview(self.preview)
+        if preview_config(self).mode == "bus":
+            raise ConfigError("preview: bus predicts the PHEV cell current only (allowed for ev_nmpc: "
+                              "perfect | persistence | smoothed)")
 
 
 @dataclass(frozen=True)
@@ -224,6 +241,15 @@ class ControllerSpec:
         if t.needs_trip:
             return True
         return hasattr(self.settings, "preview") and preview_config(self.settings).mode == "perfect"
+
+    @property
+    def trip_messages(self) -> tuple[str, ...]:
+        """The vehicle-bus trip frames the controller uses (its preview is ``bus``)."""
+        if hasattr(self.settings, "preview") and preview_config(self.settings).mode == "bus":
+            from .preview import TRIP_MESSAGES
+
+            return TRIP_MESSAGES
+        return ()
 
 
 def _rule_based(s: RuleBasedConfig, phev, ev, trip):
@@ -384,10 +410,14 @@ def build_controller(spec_: ControllerSpec, params: ControlModelParams | EvModel
 
 
 def _provider(p: PreviewConfig, trip):
-    from .preview import PersistencePreview, SmoothedPreview
+    from .preview import BusPreview, PersistencePreview, SmoothedPreview
 
     if p.mode == "perfect":
         return trip
+    if p.mode == "bus":
+        from .load_model import LoadModel, load_model_path
+
+        return BusPreview(LoadModel.load(load_model_path(p.load_model or DEFAULT_LOAD_MODEL)))
     if p.mode == "persistence":
         return PersistencePreview(p.initial_current_a, p.initial_traction_power_w)
     kwargs = {} if p.tau_s is None else {"tau_s": p.tau_s}
