@@ -42,7 +42,9 @@ plant frames arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample p
 Notifier's receive thread is checked every cycle: if it died, the node stops with RigError.
 
 The ECU never imports plant_sim: the perfect preview comes from the trip-prediction
-CSV the orchestration layer writes (like a navigation unit), indexed by PlantTime.
+CSV the orchestration layer writes (like a navigation unit), indexed by PlantTime; the bus
+preview (``controller.preview: bus``) from the TRIP_PREVIEW/TRIP_HORIZON frames, which are then
+required messages, handed to the application with each sample's snapshot.
 """
 from __future__ import annotations
 
@@ -92,10 +94,13 @@ CSV_COLUMNS = (
 )
 
 
-def required_messages(platform: str) -> tuple[str, ...]:
+def required_messages(platform: str, trip_messages: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The plant frames a step needs: temperatures and current always, SOC (PLANT_BATTERY) only
-    for the EV, whose controllers use it; PLANT_STATUS carries the plant time."""
-    return (MEASUREMENTS, BATTERY, TRIGGER) if platform == "ev" else (MEASUREMENTS, TRIGGER)
+    for the EV, whose controllers use it, TRIP_PREVIEW/TRIP_HORIZON only for a controller whose
+    preview comes from them (``EcuApplication.trip_messages``); PLANT_STATUS carries the plant
+    time."""
+    base = (MEASUREMENTS, BATTERY) if platform == "ev" else (MEASUREMENTS,)
+    return base + tuple(trip_messages) + (TRIGGER,)
 
 
 def build_application(scn: ScenarioFile, trip_csv: str | Path | None, db=None) -> EcuApplication:
@@ -166,6 +171,7 @@ class _Trigger:
     inputs: dict                        # message -> (values, bus timestamp) of the last valid frame
     at_s: float = 0.0                   # bus time the sample completed (freshness is judged here)
     states: dict = field(default_factory=dict)   # message -> MessageState name at at_s
+    trip: tuple = ()                    # (message, values) trip frames accepted since the previous sample
 
 
 class _Receiver(can.Listener):
@@ -196,6 +202,8 @@ class _Receiver(can.Listener):
         self.timeout_since: dict[str, float | None] = {n: None for n in required}
         self.timeout_episodes: dict[str, int] = {n: 0 for n in required}
         self._last_accept: dict[str, float | None] = {n: None for n in required}
+        self.trip_messages = frozenset(node.app.trip_messages)
+        self._trip: list[tuple[str, dict]] = []     # trip frames for the next sample, in arrival order
 
     # -- continuous timeout supervision (3-cycle rule)
     def _timeout_begin(self, name: str, since_s: float, how: str) -> None:
@@ -237,6 +245,8 @@ class _Receiver(can.Listener):
             return
         with self._lock:
             self._accepted(res.message, msg.timestamp)
+            if res.message in self.trip_messages:
+                self._trip.append((res.message, res.values))
             if msg.arbitration_id == self.trigger_id:
                 self._on_status(res.values, msg.timestamp)
             elif self._pending is not None and res.message in self.required:
@@ -268,7 +278,8 @@ class _Receiver(can.Listener):
         inputs = {name: (mon.latest(name), mon.last_valid_timestamp(name)) for name in self.required}
         inputs[TRIGGER] = (values, stamp)
         states = {name: mon.state(name, at_s).value for name in self.required}
-        self.triggers.put(_Trigger(k, stamp, plant_time_s, inputs, at_s, states))
+        trip, self._trip = tuple(self._trip), []
+        self.triggers.put(_Trigger(k, stamp, plant_time_s, inputs, at_s, states, trip))
 
 
 class EcuNode:
@@ -288,7 +299,7 @@ class EcuNode:
         self.db = load_database(db)
         self.monitor = MessageMonitor("ECU", self.db, realtime_factor=self.rtf, timeout_cycles=timeout_cycles)
         self.packer = Packer("ECU", self.db)
-        self.required = required_messages(platform)
+        self.required = required_messages(platform, app.trip_messages)
         self.clock = clock
         self.out_dir = Path(out_dir) if out_dir else None
         self.events = EventLog("ecu", self.out_dir / "ecu_events.csv" if self.out_dir else None,
@@ -418,9 +429,11 @@ class EcuNode:
                 trig = None
             while True:                  # a whole sample late: act on the newest sample only
                 try:
-                    trig = triggers.get_nowait()
+                    newer = triggers.get_nowait()
                 except queue.Empty:
                     break
+                self.app.receive_trip(trig.trip)     # a skipped sample's trip frames still count
+                trig = newer
             if trig is None:
                 now = self.clock()
                 if now - self._last_status_wall >= period and not self.monitor.is_valid(TRIGGER, now):
@@ -468,6 +481,7 @@ class EcuNode:
         reason = self._missing(trig)
         valid = not reason
         self._set_degraded(reason, trig)
+        self.app.receive_trip(trig.trip)     # the horizon also learns in a degraded sample
         row = dict(step=k, plant_time_s=plant_time_s, meas_valid=valid)
         if valid:
             m = trig.inputs[MEASUREMENTS][0]
@@ -481,7 +495,7 @@ class EcuNode:
                 if st.preview_outside_steps == 1 or st.preview_outside_steps % 100 == 0:
                     self.log_event(trig.at_s, "ECU", "preview_outside",
                                    f"plant time {plant_time_s:g} s outside the trip prediction "
-                                   f"({st.preview_outside_steps} samples so far; its end values are held)")
+                                   f"({st.preview_outside_steps} samples so far; {self.app.outside_note})")
             row.update(module_temp_c=x.module_temp_c, inlet_temp_c=x.inlet_temp_c, current_a=x.current_a,
                        soc=x.soc)
         else:

@@ -61,14 +61,14 @@ from dbc.node_runtime import (
 
 from .config import PlantConfig, plant_config, plant_cycle
 from .plant import build_plant
+from .trip_info import MESSAGES as TRIP_MESSAGES
+from .trip_info import TripInfo
 
 COMMAND = "ECU_FAN_COMMAND"
 #: frames the plant sends, in the order they go out within one period (STATUS last)
 SEND_ORDER = ("PLANT_MEASUREMENTS", "PLANT_BATTERY", "TRIP_PREVIEW", "TRIP_HORIZON", "PLANT_DIAG",
               "PLANT_STATUS")
 ROW_MESSAGE = "PLANT_MEASUREMENTS"          # one CSV row per cycle of this frame
-HORIZON_SPACING_M = 100.0                   # electronic-horizon profile point spacing
-HORIZON_POINTS = 10                         # points ahead the TRIP_HORIZON frames cycle through
 _COUNT_MAX = 65535
 #: exit status of a plant run that never applied one command of the ECU (safe fan throughout)
 EXIT_NO_COMMAND = 3
@@ -176,17 +176,8 @@ class PlantNode:
     # -- trip information (vehicle bus)
     def _trip_setup(self) -> None:
         tp = self.plant.trip_profile
-        self._trip_t = np.asarray(tp.time_s, dtype=float)
-        self._trip_v = np.asarray(tp.speed_mps, dtype=float)
-        self._trip_grade_pct = 100.0 * np.tan(np.asarray(tp.grade_rad, dtype=float))
-        v = self._trip_v
-        self._odo = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(self._trip_t))))
         self._power = np.asarray(tp.traction_power_w, dtype=float)
-        n_pts = int(self._odo[-1] // HORIZON_SPACING_M) + 1
-        pos = HORIZON_SPACING_M * np.arange(n_pts)
-        first = np.minimum(np.searchsorted(self._odo, pos, side="left"), len(self._odo) - 1)
-        self._hz_pos, self._hz_v, self._hz_g = pos, self._trip_v[first], self._trip_grade_pct[first]
-        self._hz_i = 0
+        self._trip = TripInfo(tp, self.db)          # TRIP_PREVIEW / TRIP_HORIZON (plant_sim.trip_info)
 
     def _clamp(self, msg: str, sig: str, value: float) -> float:
         """Sensor-style saturation at the signal's DBC range (a frame can always be packed)."""
@@ -208,18 +199,8 @@ class PlantNode:
             power = self._power[k] + (applied[1] if self.platform == "ev" else 0.0)
             return dict(SOC=c(name, "SOC", meas.soc), BatteryPower=c(name, "BatteryPower", power),
                         TemperingPowerApplied=c(name, "TemperingPowerApplied", applied[1]))
-        if name == "TRIP_PREVIEW":
-            return dict(VehicleSpeed=c(name, "VehicleSpeed", float(np.interp(t_s, self._trip_t, self._trip_v))),
-                        RoadGrade=c(name, "RoadGrade", float(np.interp(t_s, self._trip_t, self._trip_grade_pct))),
-                        TripOdometer=c(name, "TripOdometer", float(np.interp(t_s, self._trip_t, self._odo))))
-        if name == "TRIP_HORIZON":
-            odo = float(np.interp(t_s, self._trip_t, self._odo))
-            j0 = int(np.searchsorted(self._hz_pos, odo, side="left"))
-            j = min(j0 + self._hz_i % HORIZON_POINTS, len(self._hz_pos) - 1)
-            self._hz_i += 1
-            return dict(HorizonPosition=c(name, "HorizonPosition", self._hz_pos[j]),
-                        HorizonSpeed=c(name, "HorizonSpeed", self._hz_v[j]),
-                        HorizonGrade=c(name, "HorizonGrade", self._hz_g[j]))
+        if name in TRIP_MESSAGES:
+            return self._trip.signals(name, t_s)
         if name == "PLANT_DIAG":
             return dict(CmdRejectCount=min(diag[0], _COUNT_MAX), PlantOverruns=min(diag[1], _COUNT_MAX),
                         StepJitterMax=c(name, "StepJitterMax", diag[2]))

@@ -1,0 +1,83 @@
+"""The value of the NMPC's preview: one scenario run in MIL with each preview source.
+
+    python -m btms_hil.preview_value SCENARIO [--modes perfect,bus,persistence] [--out DIR]
+
+Per mode (``controller.preview``): peak module temperature, time above the limit (40 degC),
+fan effort (integral V^2 dt), closed-loop cost, samples flagged ``preview_outside``, and the
+first preview sample's error against the plant's current over that sample (RMS over the run;
+the preview's own definition: the RMS current of the sample) and of the whole window's RMS
+against the plant's RMS over the same N_p samples (the heat the horizon sees).  Writes preview_value.csv and
+preview_value.json (with the command) to ``--out``; prints the table.
+"""
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dbc.node_runtime import ArgumentParser
+from ecu_ctrl.load_model import interval_rms
+
+from .mil import run_mil
+from .scenario import load_scenario
+
+COLUMNS = ("mode", "peak_temp_c", "time_above_limit_s", "fan_effort_m2ps", "closed_loop_cost",
+           "preview_outside_samples", "preview_error_rms_a", "window_error_rms_a", "wall_s")
+
+
+def measure(scn, modes) -> list[dict]:
+    rows = []
+    from plant_sim.plant import build_plant
+
+    tp = build_plant(scn.plant, scn.drive_cycle(), scn.base_dir).trip_profile
+    for mode in modes:
+        ctrl = dict(scn.controller, preview=mode)
+        res = run_mil(scn.replace(controller=ctrl), progress=False, label=f"{scn.name} preview {mode}")
+        rec, s = res.record, res.summary
+        t = rec.column("time_s")
+        sample_s = float(scn.controller_spec.sample_s)
+        true_rms = interval_rms(tp.time_s, tp.current_a, np.append(t, t[-1] + sample_s))
+        err = rec.column("preview_current_a") - true_rms
+        n_p = int(getattr(scn.controller_spec.settings, "horizon", 1))
+        win_true = interval_rms(tp.time_s, tp.current_a, np.stack([t, t + n_p * sample_s])[:, :].T.ravel())[::2]
+        win_err = rec.column("preview_window_rms_a") - win_true
+        rows.append({"mode": mode, "peak_temp_c": round(s["peak_temp_c"], 3),
+                     "time_above_limit_s": round(s["time_above_limit_s"], 1),
+                     "fan_effort_m2ps": round(s["fan_effort_m2ps"], 0),
+                     "closed_loop_cost": round(s["closed_loop_cost"], 1),
+                     "preview_outside_samples": int(np.nansum(rec.column("preview_outside"))),
+                     "preview_error_rms_a": round(float(np.sqrt(np.nanmean(err ** 2))), 2),
+                     "window_error_rms_a": round(float(np.sqrt(np.nanmean(win_err ** 2))), 2),
+                     "wall_s": round(res.wall_s, 1)})
+    return rows
+
+
+def main(argv=None, prog: str = "python -m btms_hil.preview_value") -> int:
+    ap = ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", help="scenario YAML file or packaged name (an NMPC controller)")
+    ap.add_argument("--modes", default="perfect,bus,persistence", help="preview modes, comma-separated")
+    ap.add_argument("--out", help="folder for preview_value.csv/.json")
+    args = ap.parse_args(argv)
+    scn = load_scenario(args.scenario)
+    rows = measure(scn, [m for m in args.modes.split(",") if m])
+    print(" | ".join(COLUMNS))
+    for r in rows:
+        print(" | ".join(str(r[c]) for c in COLUMNS))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        with (out / "preview_value.csv").open("w") as fh:
+            fh.write(",".join(COLUMNS) + "\n")
+            for r in rows:
+                fh.write(",".join(str(r[c]) for c in COLUMNS) + "\n")
+        cmd = "python -m btms_hil.preview_value " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+        (out / "preview_value.json").write_text(json.dumps({"command": cmd, "scenario": scn.source,
+                                                            "rows": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
