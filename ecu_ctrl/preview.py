@@ -287,6 +287,11 @@ class BusPreview:
     cell current there, and each controller sample gets the RMS over its sub-samples (the
     preview's definition, module doc).
 
+    Resolution: with points 100 m apart the acceleration is a 4-5 s average, and the current is
+    dominated by m*a*v, so a single sample's current is only as good as that (on a synthetic
+    trip ~25 % of the RMS current per sample, the window's RMS within a few %; a natural
+    cubic spline through the nodes was tried and was not better).
+
     What an electronic horizon cannot say: stops.  A horizon point carries the speed expected
     at a position, not how long the vehicle stands there, so a stop ahead shows as a slow point
     and a standstill is predicted to end (the vehicle accelerates towards the next point).
@@ -351,19 +356,18 @@ class BusPreview:
         s, v, g = self._nodes()
         ds = np.diff(s)
         dt = 2.0 * ds / np.maximum(v[:-1] + v[1:], 2.0 * self.min_speed_mps)
-        acc = np.divide(v[1:] - v[:-1], dt, out=np.zeros_like(dt), where=dt > 0)
         t_nodes = np.concatenate([[0.0], np.cumsum(dt)])
         self.covered_s = float(t_nodes[-1])
         inside = tau_s < t_nodes[-1]
         if ds.size == 0:
             return np.full_like(tau_s, v[-1]), np.zeros_like(tau_s), np.full_like(tau_s, g[-1]), inside
-        j = np.clip(np.searchsorted(t_nodes, tau_s, side="right") - 1, 0, ds.size - 1)
-        tau = tau_s - t_nodes[j]
-        frac = np.clip(tau / dt[j], 0.0, 1.0)
-        speed = np.where(inside, np.maximum(v[j] + acc[j] * tau, 0.0), v[-1])
-        accel = np.where(inside, acc[j], 0.0)
-        grade = np.where(inside, g[j] + (g[j + 1] - g[j]) * frac, g[-1])
-        return speed, accel, grade, inside
+        tq = np.minimum(tau_s, t_nodes[-1])
+        j = np.clip(np.searchsorted(t_nodes, tq, side="right") - 1, 0, ds.size - 1)
+        acc = np.divide(v[1:] - v[:-1], dt, out=np.zeros_like(dt), where=dt > 0)
+        speed, accel = np.maximum(v[j] + acc[j] * (tq - t_nodes[j]), 0.0), acc[j]
+        grade = np.interp(tq, t_nodes, g)
+        return (np.where(inside, speed, v[-1]), np.where(inside, accel, 0.0), np.where(inside, grade, g[-1]),
+                inside)
 
     def window(self, time_s: float, n: int, sample_s: float) -> Preview:
         _validate_n_dt(n, sample_s)
