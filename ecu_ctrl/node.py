@@ -432,7 +432,8 @@ class EcuNode:
                     newer = triggers.get_nowait()
                 except queue.Empty:
                     break
-                self.app.receive_trip(trig.trip)     # a skipped sample's trip frames still count
+                if trig is not None:
+                    self.app.receive_trip(trig.trip)     # a skipped sample's trip frames still count
                 trig = newer
             if trig is None:
                 now = self.clock()
