@@ -7,7 +7,7 @@ fan effort (integral V^2 dt), closed-loop cost, samples flagged ``preview_outsid
 first preview sample's error against the plant's current over that sample (RMS over the run;
 the preview's own definition: the RMS current of the sample) and of the whole window's RMS
 against the plant's RMS over the same N_p samples (the heat the horizon sees).  Writes preview_value.csv and
-preview_value.json (with the command) to ``--out``; prints the table.
+preview_value.json (with the command) and preview_value.png to ``--out``; prints the table.
 """
 from __future__ import annotations
 
@@ -28,7 +28,8 @@ COLUMNS = ("mode", "peak_temp_c", "time_above_limit_s", "fan_effort_m2ps", "clos
            "preview_outside_samples", "preview_error_rms_a", "window_error_rms_a", "wall_s")
 
 
-def measure(scn, modes) -> list[dict]:
+def measure(scn, modes, records: dict | None = None) -> list[dict]:
+    """One MIL run per mode; ``records`` (if given) gets mode -> (RunRecord, true window RMS)."""
     rows = []
     from plant_sim.plant import build_plant
 
@@ -44,6 +45,8 @@ def measure(scn, modes) -> list[dict]:
         n_p = int(getattr(scn.controller_spec.settings, "horizon", 1))
         win_true = interval_rms(tp.time_s, tp.current_a, np.stack([t, t + n_p * sample_s])[:, :].T.ravel())[::2]
         win_err = rec.column("preview_window_rms_a") - win_true
+        if records is not None:
+            records[mode] = (rec, win_true)
         rows.append({"mode": mode, "peak_temp_c": round(s["peak_temp_c"], 3),
                      "time_above_limit_s": round(s["time_above_limit_s"], 1),
                      "fan_effort_m2ps": round(s["fan_effort_m2ps"], 0),
@@ -55,6 +58,35 @@ def measure(scn, modes) -> list[dict]:
     return rows
 
 
+def plot(records: dict, limit_c: float, path: Path) -> Path:
+    """Module temperature, fan velocity and the preview window's RMS current per mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for mode, (rec, _) in records.items():
+        t = rec.column("time_s")
+        ax[0].plot(t, rec.column("module_temp_c"), lw=1, label=mode)
+        ax[1].plot(t, rec.column("fan_velocity_mps"), lw=0.8, label=mode)
+        ax[2].plot(t, rec.column("preview_window_rms_a"), lw=0.8, label=f"{mode} preview")
+    rec, win_true = next(iter(records.values()))
+    ax[2].plot(rec.column("time_s"), win_true, "k", lw=0.8, label="plant (true)")
+    ax[0].axhline(limit_c, color="r", ls=":", lw=0.8)
+    ax[0].set_ylabel("module temp [degC]")
+    ax[1].set_ylabel("fan [m/s]")
+    ax[2].set_ylabel("window RMS current [A]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.legend(loc="upper right", fontsize=7)
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None, prog: str = "python -m btms_hil.preview_value") -> int:
     ap = ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     ap.add_argument("scenario", help="scenario YAML file or packaged name (an NMPC controller)")
@@ -62,7 +94,8 @@ def main(argv=None, prog: str = "python -m btms_hil.preview_value") -> int:
     ap.add_argument("--out", help="folder for preview_value.csv/.json")
     args = ap.parse_args(argv)
     scn = load_scenario(args.scenario)
-    rows = measure(scn, [m for m in args.modes.split(",") if m])
+    records: dict = {}
+    rows = measure(scn, [m for m in args.modes.split(",") if m], records)
     print(" | ".join(COLUMNS))
     for r in rows:
         print(" | ".join(str(r[c]) for c in COLUMNS))
@@ -74,7 +107,8 @@ def main(argv=None, prog: str = "python -m btms_hil.preview_value") -> int:
             for r in rows:
                 fh.write(",".join(str(r[c]) for c in COLUMNS) + "\n")
         cmd = "python -m btms_hil.preview_value " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-        (out / "preview_value.json").write_text(json.dumps({"command": cmd, "scenario": scn.source,
+        plot(records, scn.score().temp_max_c, out / "preview_value.png")
+        (out / "preview_value.json").write_text(json.dumps({"command": cmd, "scenario": args.scenario,
                                                             "rows": rows}, indent=1) + "\n")
     return 0
 

@@ -298,21 +298,30 @@ class BusPreview:
 
     Beyond the farthest horizon point the horizon says nothing: those samples are FLAGGED
     (``outside`` is True for the window, ``outside_from`` is the first such sample) and
-    continued conservatively by persistence of the last predicted value (cruise at the last
-    point's speed and grade, a = 0), never by silently holding a stale prediction of time.
+    continued by persistence of the predicted value -- ``continuation="mean"`` (default): the RMS
+    current predicted over the covered part of the window, i.e. the heat rate the horizon saw
+    ahead, accelerations included; ``"last"``: the current at the last point (cruise at its speed
+    and grade, a = 0), which on stop-and-go driving under-predicts the heat (udds_warm_nmpc,
+    N_p = 400 s: closed-loop cost 29.6e6 with "mean", 32.0e6 with "last", perfect 25.9e6,
+    persistence of the measured current 36.5e6; python -m btms_hil.preview_value).  Never a
+    silently held stale prediction.
     Before the first TRIP_PREVIEW the whole window is flagged and holds the last measured
     current (``observe``), like ``PersistencePreview``.
     """
 
     trip_messages = TRIP_MESSAGES
-    outside_note = "beyond the farthest horizon point: the last predicted value persists"
+    outside_note = "beyond the farthest horizon point: the predicted RMS current persists"
 
-    def __init__(self, load_model, *, min_speed_mps: float = 0.5, resolution_s: float = 1.0):
+    def __init__(self, load_model, *, min_speed_mps: float = 0.5, resolution_s: float = 1.0,
+                 continuation: str = "mean"):
         if not (math.isfinite(min_speed_mps) and min_speed_mps > 0):
             raise ValueError(f"BusPreview min_speed_mps = {min_speed_mps!r} is out of range (allowed: > 0)")
         if not (math.isfinite(resolution_s) and resolution_s > 0):
             raise ValueError(f"BusPreview resolution_s = {resolution_s!r} is out of range (allowed: > 0)")
+        if continuation not in ("mean", "last"):
+            raise ValueError(f"BusPreview continuation = {continuation!r} is out of range (allowed: mean | last)")
         self.model = load_model
+        self.continuation = continuation
         self.min_speed_mps, self.resolution_s = float(min_speed_mps), float(resolution_s)
         self.reset()
 
@@ -379,6 +388,8 @@ class BusPreview:
         tau = (np.arange(n * m) + 0.5) * (sample_s / m)
         speed, accel, grade, inside = self.profile(tau)
         cur = self.model.current_a(speed, accel, grade)
+        if self.continuation == "mean" and inside.any() and not inside.all():
+            cur = np.where(inside, cur, np.sqrt(np.mean(np.square(cur[inside]))))
         rms = np.sqrt(np.mean(np.square(cur).reshape(n, m), axis=1)) if n else np.zeros(0)
         full = inside.reshape(n, m).all(axis=1) if n else np.zeros(0, bool)
         self.outside_from = int(np.argmin(full)) if n and not full.all() else n

@@ -152,11 +152,17 @@ def test_bus_window_beyond_the_horizon_is_flagged_and_persists_the_last_predicti
     w = bus.window(100.0, 200, 1.0).current_a
     k = bus.outside_from
     assert bus.outside and 20 < k < 80 and k == math.floor(bus.covered_s)
-    assert np.all(w[k + 1:] == w[-1])               # persistence of the last predicted value
+    assert np.all(w[k + 1:] == w[-1])               # persistence of the predicted value
+    assert w[-1] == pytest.approx(math.sqrt(np.mean(w[:k] ** 2)), rel=0.02)   # "mean": the heat rate ahead
     s, _, _, inside = bus.profile(np.array([bus.covered_s + 1.0]))
     pos = info.horizon_position_m
     last = pos[pos > info.odometer_m(100.0)][9]    # the farthest of the 10 points ahead
     assert not inside[0] and s[0] == pytest.approx(info.horizon_speed_mps[pos == last][0], abs=0.01)
+    cruise = BusPreview(model, continuation="last")
+    _feed(cruise, info, -0.1, 100.0)
+    wl = cruise.window(100.0, 200, 1.0).current_a
+    g_last = info.horizon_grade_pct[pos == last][0] / 100
+    assert wl[-1] == pytest.approx(abs(model.current_a(s[0], 0.0, g_last)), rel=1e-3)   # cruise at the last point
 
 
 def test_interval_rms_is_the_rms_of_a_zero_order_hold_profile():
