@@ -22,10 +22,12 @@ the plant's powertrain:
   limits are left out of the regression.
 
 Scope: a charge-depleting PHEV (or an EV).  Once a PHEV's energy management is in charge
-sustaining the current follows the engine strategy and SOC, not the road load (on
-calgary_vancouver after ~3000 s); the model then over-predicts.  When the recording has no
-grade (|grade| < 0.1 % throughout) the grade coefficient is not identifiable and is tied to the
-inertial one (m_eff ~ m, both multiply a force of the vehicle's mass).
+sustaining, the current follows the engine strategy and SOC, not the road load (on
+calgary_vancouver from ~930 s, where the engine starts charging); the model then over-predicts.
+When the recording has no grade (|grade| < 0.1 % throughout) the grade coefficient is not
+identifiable and is tied to the inertial one (m_eff ~ m, both multiply a force of the vehicle's
+mass).  The packaged fit (udds, hwfet) has no grade, so its grade term is that tie, not validated
+against the plant: on calgary_vancouver the battery is depleted before the first grade.
 
 The coefficients are fitted by linear least squares (:func:`fit_load_model`, pure)
 from a recorded run (speed, grade, cell current), by ``btms identify-load``, and live in a

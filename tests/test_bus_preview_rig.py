@@ -74,3 +74,24 @@ def test_hil_bus_preview_receives_trip_frames_tracks_the_current_and_equals_mil(
     assert rms(win - win_true) < 0.9 * rms(persist - win_true)
     assert rms(win - win_true) < 0.6 * rms(win_true)
     assert rms(first - first_true) < rms(first_true)
+
+
+def test_a_plant_without_trip_frames_degrades_a_bus_preview_ecu_and_names_the_message(tmp_path, rig,  # noqa: F811
+                                                                                        monkeypatch):
+    """The DBC: TRIP_PREVIEW and TRIP_HORIZON are required by a trip-preview controller.  A plant
+    that never sends them gets the safe command (FALLBACK) with the missing message named; the
+    CSV preview never requires them (test above)."""
+    import plant_sim.node as plant_node
+
+    monkeypatch.setattr(plant_node, "SEND_ORDER", tuple(n for n in plant_node.SEND_ORDER if n not in TRIP_MESSAGES))
+    scn = load_scenario(write_scenario(tmp_path, duration_s=5.0, initial_temp_c=30.0, controller=BUS_NMPC))
+    plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path)
+    th, stop = rig.start(ecu.run)
+    assert ecu.ready.wait(10)
+    pst = plant.run()
+    stop.set()
+    th.join(10)
+    assert "TRIP_PREVIEW" not in pst.frames_sent
+    assert len(ecu.rows) == 6 and all(r["mode"] == "FALLBACK" and not r["meas_valid"] for r in ecu.rows)
+    assert set(ecu.stats.degraded_reasons) == {"TRIP_PREVIEW no data"}
+    assert all(r["fan_velocity_mps"] == pytest.approx(24.0) for r in ecu.rows)     # the thermostat's v_max
