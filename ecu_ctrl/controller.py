@@ -50,6 +50,10 @@ class Preview:
 
     current_a: np.ndarray = field(default_factory=lambda: np.zeros(0))
     traction_power_w: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: first sample not covered by the trip information (the tail from here on is a documented
+    #: continuation, not a prediction); None = the whole window is covered or the provider
+    #: does not say
+    outside_from: int | None = None
 
 
 @dataclass(frozen=True)

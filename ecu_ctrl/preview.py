@@ -179,7 +179,8 @@ class PerfectPreview:
                if self._current is not None and n > 0 else np.zeros(0))
         pw = (self._power.interval_mean(edges, square=False)
               if self._power is not None and n > 0 else np.zeros(0))
-        return Preview(current_a=cur, traction_power_w=pw)
+        beyond = np.flatnonzero((edges[1:] > self.time_s[-1] + 1e-9) | (edges[:-1] < self.time_s[0] - 1e-9))
+        return Preview(current_a=cur, traction_power_w=pw, outside_from=int(beyond[0]) if beyond.size else None)
 
 
 class PersistencePreview:
@@ -383,7 +384,8 @@ class BusPreview:
         n = int(n)
         if self._now is None:                                   # no trip information yet
             self.outside, self.outside_from, self.covered_s = n > 0, 0, 0.0
-            return Preview(current_a=np.full(n, self._measured_a), traction_power_w=np.zeros(n))
+            return Preview(current_a=np.full(n, self._measured_a), traction_power_w=np.zeros(n),
+                           outside_from=0 if n else None)
         m = max(1, int(math.ceil(sample_s / self.resolution_s - 1e-9)))
         tau = (np.arange(n * m) + 0.5) * (sample_s / m)
         speed, accel, grade, inside = self.profile(tau)
@@ -394,4 +396,5 @@ class BusPreview:
         full = inside.reshape(n, m).all(axis=1) if n else np.zeros(0, bool)
         self.outside_from = int(np.argmin(full)) if n and not full.all() else n
         self.outside = self.outside_from < n
-        return Preview(current_a=rms, traction_power_w=np.zeros(n))
+        return Preview(current_a=rms, traction_power_w=np.zeros(n),
+                       outside_from=self.outside_from if self.outside else None)

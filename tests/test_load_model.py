@@ -152,6 +152,7 @@ def test_bus_window_beyond_the_horizon_is_flagged_and_persists_the_last_predicti
     w = bus.window(100.0, 200, 1.0).current_a
     k = bus.outside_from
     assert bus.outside and 20 < k < 80 and k == math.floor(bus.covered_s)
+    assert bus.window(100.0, 200, 1.0).outside_from == k and bus.window(100.0, 10, 1.0).outside_from is None
     assert np.all(w[k + 1:] == w[-1])               # persistence of the predicted value
     assert w[-1] == pytest.approx(math.sqrt(np.mean(w[:k] ** 2)), rel=0.02)   # "mean": the heat rate ahead
     s, _, _, inside = bus.profile(np.array([bus.covered_s + 1.0]))
@@ -163,6 +164,12 @@ def test_bus_window_beyond_the_horizon_is_flagged_and_persists_the_last_predicti
     wl = cruise.window(100.0, 200, 1.0).current_a
     g_last = info.horizon_grade_pct[pos == last][0] / 100
     assert wl[-1] == pytest.approx(abs(model.current_a(s[0], 0.0, g_last)), rel=1e-3)   # cruise at the last point
+
+
+def test_perfect_preview_marks_the_window_tail_beyond_its_profile():
+    p = PerfectPreview([0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0])
+    assert p.window(0.0, 3, 1.0).outside_from is None
+    assert p.window(1.0, 4, 1.0).outside_from == 2          # [3, 4) lies after the profile's end
 
 
 def test_interval_rms_is_the_rms_of_a_zero_order_hold_profile():
