@@ -177,3 +177,48 @@ def test_interval_rms_is_the_rms_of_a_zero_order_hold_profile():
     y = np.array([3.0, -4.0, 0.0, 0.0])
     assert interval_rms(t, y, [0.0, 2.0]) == pytest.approx([math.sqrt((9 + 16) / 2)])
     assert interval_rms(t, y, [0.5, 1.5, 3.0]) == pytest.approx([math.sqrt((9 + 16) / 2), math.sqrt(16 * 0.5 / 1.5)])
+
+
+@pytest.mark.parametrize("controller, needle", [
+    ("{type: nmpc, preview: {mode: bus, load_model: load_model_nowhere}}",
+     "controller.preview: load_model: 'load_model_nowhere' is not a packaged load model (allowed: load_model_public"),
+    ("{type: nmpc, preview: {mode: bus, tau_s: 30}}", "mode: bus takes no other keys (allowed: mode, load_model)"),
+    ("{type: nmpc, preview: {mode: perfect, load_model: load_model_thesis}}",
+     "load_model: applies to mode bus only (mode is perfect)"),
+    ("{type: nmpc, preview: radar}", "(allowed: perfect | persistence | smoothed | bus"),
+])
+def test_bus_preview_keys_are_validated_at_load(tmp_path, controller, needle):
+    from btms_hil.scenario import load_scenario
+
+    p = tmp_path / "s.yaml"
+    p.write_text(f"name: s\ncycle: udds\nplant: {{initial_temp_c: 30}}\ncontroller: {controller}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(p)
+    assert needle in str(exc.value) and str(exc.value).startswith(str(p))
+
+
+def test_ev_nmpc_refuses_the_bus_preview(tmp_path):
+    from btms_hil.scenario import load_scenario
+
+    p = tmp_path / "ev.yaml"
+    p.write_text("name: ev\nplatform: ev\ncycle: udds\nplant: {model: ev}\ncontroller: {type: ev_nmpc, preview: bus}\n")
+    with pytest.raises(ConfigError, match="bus predicts the PHEV cell current only"):
+        load_scenario(p)
+
+
+def test_identify_load_command_writes_a_model_with_its_provenance(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "lm.yaml"
+    r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "identify-load", "--fit", "udds", "--validate", "hwfet",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = LoadModel.load(out)
+    assert m.provenance["command"] == f"btms identify-load --fit udds --validate hwfet --out {out}"
+    assert m.provenance["fit_cycles"] == ["udds"] and m.provenance["validation"][0]["cycle"] == "hwfet"
+    assert "validation on hwfet" in r.stdout
+    bad = subprocess.run([sys.executable, "-m", "btms_hil.cli", "identify-load", "--fit", "udds", "--validate", "udds",
+                          "--out", str(tmp_path / "x.yaml")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--validate: ['udds'] are also fitted" in bad.stderr
+    assert not (tmp_path / "x.yaml").exists()
