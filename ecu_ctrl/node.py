@@ -250,6 +250,8 @@ class _Receiver(can.Listener):
             self._accepted(res.message, msg.timestamp)
             if res.message in self.trip_messages:
                 self._trip.append((res.message, res.values))
+                if len(self._trip) > 4096:          # no sample for minutes (clock lost): keep the newest
+                    del self._trip[:2048]
             if msg.arbitration_id == self.trigger_id:
                 self._on_status(res.values, msg.timestamp)
             elif self._pending is not None and res.message in self.required:

@@ -339,8 +339,10 @@ class BusPreview:
         """One accepted trip frame (decoded signals)."""
         self.frames += 1
         if name == "TRIP_PREVIEW":
-            self._now = (float(values["VehicleSpeed"]), float(values["RoadGrade"]) / 100.0,
-                         float(values["TripOdometer"]))
+            odo = float(values["TripOdometer"])
+            if self._now is not None and odo < self._now[2] - 1.0:
+                self._points.clear()                # the odometer went back: a new trip, its own route
+            self._now = (float(values["VehicleSpeed"]), float(values["RoadGrade"]) / 100.0, odo)
         elif name == "TRIP_HORIZON":
             self._points[float(values["HorizonPosition"])] = (float(values["HorizonSpeed"]),
                                                               float(values["HorizonGrade"]) / 100.0)

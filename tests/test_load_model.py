@@ -166,6 +166,20 @@ def test_bus_window_beyond_the_horizon_is_flagged_and_persists_the_last_predicti
     assert wl[-1] == pytest.approx(abs(model.current_a(s[0], 0.0, g_last)), rel=1e-3)   # cruise at the last point
 
 
+def test_bus_preview_forgets_the_route_when_the_odometer_goes_back():
+    t, v, a, g = synthetic_trip(6, n=300)
+    model = fit_load_model(v, a, g, true_cell_current(v, a, g), ocv_v=OCV_V, r_ohm=R_OHM).model
+    info = TripInfo(_profile(t, v, g, model.current_a(v, a, g)))
+    bus = BusPreview(model)
+    _feed(bus, info, -0.1, 100.0)
+    bus.window(100.0, 5, 1.0)                       # drops the points passed
+    assert len(bus._points) == 10 and not bus.outside
+    bus.on_frame("TRIP_PREVIEW", {"VehicleSpeed": 0.0, "RoadGrade": 0.0, "TripOdometer": 0.0})   # a new trip
+    assert bus._points == {}
+    bus.window(0.0, 5, 1.0)
+    assert bus.outside and bus.outside_from == 0
+
+
 def test_perfect_preview_marks_the_window_tail_beyond_its_profile():
     p = PerfectPreview([0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0])
     assert p.window(0.0, 3, 1.0).outside_from is None
