@@ -2,12 +2,13 @@
 
     python -m btms_hil.preview_value SCENARIO [--modes perfect,bus,persistence] [--out DIR]
 
-Per mode (``controller.preview``): peak module temperature, time above the limit (40 degC),
-fan effort (integral V^2 dt), closed-loop cost, samples flagged ``preview_outside``, and the
-first preview sample's error against the plant's current over that sample (RMS over the run;
-the preview's own definition: the RMS current of the sample) and of the whole window's RMS
-against the plant's RMS over the same N_p samples (the heat the horizon sees).  Writes preview_value.csv and
-preview_value.json (with the command) and preview_value.png to ``--out``; prints the table.
+Per mode (``controller.preview``, or the diagnostic ``bus_oracle``: see HorizonOracle): peak
+module temperature, time above the limit (40 degC), fan effort (integral V^2 dt), closed-loop
+cost, samples flagged ``preview_outside``, and the first preview sample's error against the
+plant's current over that sample (RMS over the run; the preview's own definition: the RMS
+current of the sample) and of the whole window's RMS against the plant's RMS over the same N_p
+samples (the heat the horizon sees).  Writes preview_value.csv, preview_value.json (with the
+command) and preview_value.png to ``--out``; prints the table.
 """
 from __future__ import annotations
 
@@ -28,6 +29,57 @@ COLUMNS = ("mode", "peak_temp_c", "time_above_limit_s", "fan_effort_m2ps", "clos
            "preview_outside_samples", "preview_error_rms_a", "window_error_rms_a", "wall_s")
 
 
+class HorizonOracle:
+    """Diagnostic mode ``bus_oracle``: the bus preview's horizon coverage and continuation, but the
+    plant's true current inside the covered part (the perfect preview there).  Against ``bus`` it
+    measures what the horizon's content costs (invisible stops, 100 m acceleration resolution,
+    load-model error); against ``perfect`` what the horizon's length costs."""
+
+    def __init__(self, bus, perfect):
+        self.bus, self.perfect = bus, perfect
+        self.trip_messages, self.outside_note = bus.trip_messages, bus.outside_note
+
+    def __getattr__(self, name):                   # outside, outside_from, covered_s, frames
+        return getattr(self.bus, name)
+
+    def reset(self):
+        self.bus.reset()
+
+    def on_frame(self, name, values):
+        self.bus.on_frame(name, values)
+
+    def observe(self, time_s, current_a=None, traction_power_w=None):
+        self.bus.observe(time_s, current_a, traction_power_w)
+
+    def window(self, time_s, n, sample_s):
+        from ecu_ctrl.controller import Preview
+
+        self.bus.window(time_s, n, sample_s)
+        true = self.perfect.window(time_s, n, sample_s).current_a
+        k = self.bus.outside_from
+        cur = true.copy()
+        if 0 < k < n:
+            cur[k:] = np.sqrt(np.mean(true[:k] ** 2))
+        elif k == 0 and n:
+            cur[:] = self.bus.window(time_s, n, sample_s).current_a
+        return Preview(current_a=cur, traction_power_w=np.zeros(n))
+
+
+def _oracle_controller(scn, tp):
+    from ecu_ctrl.registry import build_controller
+
+    from .mil import trip_preview
+
+    spec = load_spec_with_preview(scn, "bus")
+    ctrl = build_controller(spec, scn.control_model_params)
+    ctrl.preview_provider = HorizonOracle(ctrl.preview_provider, trip_preview(tp))
+    return ctrl
+
+
+def load_spec_with_preview(scn, mode):
+    return scn.replace(controller=dict(scn.controller, preview=mode)).controller_spec
+
+
 def measure(scn, modes, records: dict | None = None) -> list[dict]:
     """One MIL run per mode; ``records`` (if given) gets mode -> (RunRecord, true window RMS)."""
     rows = []
@@ -35,8 +87,12 @@ def measure(scn, modes, records: dict | None = None) -> list[dict]:
 
     tp = build_plant(scn.plant, scn.drive_cycle(), scn.base_dir).trip_profile
     for mode in modes:
-        ctrl = dict(scn.controller, preview=mode)
-        res = run_mil(scn.replace(controller=ctrl), progress=False, label=f"{scn.name} preview {mode}")
+        if mode == "bus_oracle":
+            res = run_mil(scn.replace(controller=dict(scn.controller, preview="bus")), progress=False,
+                          label=f"{scn.name} preview {mode}", controller=_oracle_controller(scn, tp))
+        else:
+            res = run_mil(scn.replace(controller=dict(scn.controller, preview=mode)), progress=False,
+                          label=f"{scn.name} preview {mode}")
         rec, s = res.record, res.summary
         t = rec.column("time_s")
         sample_s = float(scn.controller_spec.sample_s)

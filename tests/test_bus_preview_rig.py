@@ -95,3 +95,24 @@ def test_a_plant_without_trip_frames_degrades_a_bus_preview_ecu_and_names_the_me
     assert len(ecu.rows) == 6 and all(r["mode"] == "FALLBACK" and not r["meas_valid"] for r in ecu.rows)
     assert set(ecu.stats.degraded_reasons) == {"TRIP_PREVIEW no data"}
     assert all(r["fan_velocity_mps"] == pytest.approx(24.0) for r in ecu.rows)     # the thermostat's v_max
+
+
+def test_preview_value_measures_the_three_sources_and_the_oracle(tmp_path):
+    """python -m btms_hil.preview_value: one MIL run per preview source, the window error ordered
+    perfect < bus < persistence on the start of UDDS; the oracle (true current inside the bus
+    horizon's coverage) errs less than the bus inside it; CSV, JSON with the command, PNG."""
+    import json
+
+    from btms_hil.preview_value import main
+
+    scn = write_scenario(tmp_path, duration_s=60.0, initial_temp_c=35.5, controller=BUS_NMPC)
+    assert main([str(scn), "--modes", "perfect,bus,persistence,bus_oracle", "--out", str(tmp_path / "pv")]) == 0
+    data = json.loads((tmp_path / "pv" / "preview_value.json").read_text())
+    assert data["command"].startswith("python -m btms_hil.preview_value ")
+    rows = {r["mode"]: r for r in data["rows"]}
+    err = {m: r["window_error_rms_a"] for m, r in rows.items()}
+    assert err["perfect"] < err["bus"] < err["persistence"]
+    assert err["bus_oracle"] < err["bus"]
+    assert rows["perfect"]["preview_outside_samples"] == 0 < rows["bus"]["preview_outside_samples"]
+    assert (tmp_path / "pv" / "preview_value.png").stat().st_size > 10_000
+    assert (tmp_path / "pv" / "preview_value.csv").read_text().count("\n") == 5
