@@ -2,7 +2,8 @@
 
     python -m btms_hil.preview_value SCENARIO [--modes perfect,bus,persistence] [--out DIR]
 
-Per mode (``controller.preview``, or the diagnostic ``bus_oracle``: see HorizonOracle): peak
+Per mode (``controller.preview``; ``bus_last``: the bus preview with ``continuation: last``; the
+diagnostic ``bus_oracle``: see HorizonOracle): peak
 module temperature, time above the limit (40 degC), fan effort (integral V^2 dt), closed-loop
 cost, samples flagged ``preview_outside``, and the first preview sample's error against the
 plant's current over that sample (RMS over the run; the preview's own definition: the RMS
@@ -91,7 +92,8 @@ def measure(scn, modes, records: dict | None = None) -> list[dict]:
             res = run_mil(scn.replace(controller=dict(scn.controller, preview="bus")), progress=False,
                           label=f"{scn.name} preview {mode}", controller=_oracle_controller(scn, tp))
         else:
-            res = run_mil(scn.replace(controller=dict(scn.controller, preview=mode)), progress=False,
+            preview = {"mode": "bus", "continuation": "last"} if mode == "bus_last" else mode
+            res = run_mil(scn.replace(controller=dict(scn.controller, preview=preview)), progress=False,
                           label=f"{scn.name} preview {mode}")
         rec, s = res.record, res.summary
         t = rec.column("time_s")

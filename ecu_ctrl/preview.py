@@ -304,8 +304,9 @@ class BusPreview:
     ahead, accelerations included; ``"last"``: the current at the last point (cruise at its speed
     and grade, a = 0), which on stop-and-go driving under-predicts the heat (udds_warm_nmpc,
     N_p = 400 s: closed-loop cost 29.6e6 with "mean", 32.0e6 with "last", perfect 25.9e6,
-    persistence of the measured current 36.5e6; python -m btms_hil.preview_value).  Never a
-    silently held stale prediction.
+    persistence of the measured current 36.5e6; ``python -m btms_hil.preview_value udds_warm_nmpc
+    --modes perfect,bus,bus_last,persistence``; scenario key ``preview: {mode: bus, continuation:
+    last}``).  Never a silently held stale prediction.
     Before the first TRIP_PREVIEW the whole window is flagged and holds the last measured
     current (``observe``), like ``PersistencePreview``.
     """

@@ -46,6 +46,9 @@ class PreviewConfig:
     initial_traction_power_w: float = spec(0.0, range=(-1e6, 1e6))
     load_model: str | None = spec(None, doc="bus only: a packaged load model (ecu_ctrl/data), default "
                                             + DEFAULT_LOAD_MODEL)
+    continuation: str | None = spec(None, choices=(None, "mean", "last"),
+                                    doc="bus only: beyond the horizon the predicted RMS current (mean, default) "
+                                        "or the last point's cruise current (last)")
 
     def check(self) -> None:
         if self.mode == "perfect" and (self.tau_s is not None or self.initial_current_a
@@ -53,7 +56,9 @@ class PreviewConfig:
             raise ConfigError("mode: perfect takes no other keys (allowed: mode)")
         if self.mode == "bus" and (self.tau_s is not None or self.initial_current_a
                                    or self.initial_traction_power_w):
-            raise ConfigError("mode: bus takes no other keys (allowed: mode, load_model)")
+            raise ConfigError("mode: bus takes no other keys (allowed: mode, load_model, continuation)")
+        if self.continuation is not None and self.mode != "bus":
+            raise ConfigError(f"continuation: applies to mode bus only (mode is {self.mode})")
         if self.load_model is not None:
             if self.mode != "bus":
                 raise ConfigError(f"load_model: applies to mode bus only (mode is {self.mode})")
@@ -417,7 +422,8 @@ def _provider(p: PreviewConfig, trip):
     if p.mode == "bus":
         from .load_model import LoadModel, load_model_path
 
-        return BusPreview(LoadModel.load(load_model_path(p.load_model or DEFAULT_LOAD_MODEL)))
+        return BusPreview(LoadModel.load(load_model_path(p.load_model or DEFAULT_LOAD_MODEL)),
+                          continuation=p.continuation or "mean")
     if p.mode == "persistence":
         return PersistencePreview(p.initial_current_a, p.initial_traction_power_w)
     kwargs = {} if p.tau_s is None else {"tau_s": p.tau_s}

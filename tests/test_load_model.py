@@ -196,7 +196,9 @@ def test_interval_rms_is_the_rms_of_a_zero_order_hold_profile():
 @pytest.mark.parametrize("controller, needle", [
     ("{type: nmpc, preview: {mode: bus, load_model: load_model_nowhere}}",
      "controller.preview: load_model: 'load_model_nowhere' is not a packaged load model (allowed: load_model_public"),
-    ("{type: nmpc, preview: {mode: bus, tau_s: 30}}", "mode: bus takes no other keys (allowed: mode, load_model)"),
+    ("{type: nmpc, preview: {mode: bus, tau_s: 30}}",
+     "mode: bus takes no other keys (allowed: mode, load_model, continuation)"),
+    ("{type: nmpc, preview: {mode: smoothed, continuation: last}}", "continuation: applies to mode bus only"),
     ("{type: nmpc, preview: {mode: perfect, load_model: load_model_thesis}}",
      "load_model: applies to mode bus only (mode is perfect)"),
     ("{type: nmpc, preview: radar}", "(allowed: perfect | persistence | smoothed | bus"),
