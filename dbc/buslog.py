@@ -104,6 +104,59 @@ def open_bus_logger(path: str | Path, channel: str | None = "vcan0", *, where: s
     return BusLogger(check_bus_log_path(path, where), channel)
 
 
+class LoggedBus:
+    """A node's bus that logs what the node sends and what it receives (``--bus-log`` of
+    ``btms plant`` / ``btms ecu``): ``send`` writes the frame stamped with the wall clock at
+    the send (python-can's ``is_rx`` False), ``recv`` writes each frame the node gets, i.e.
+    only the IDs its DBC filters pass (in the kernel on SocketCAN, in python-can's ``recv``
+    elsewhere), with the bus's receive time stamp.  Everything else is the wrapped bus
+    (a Notifier reads it as usual); ``shutdown`` closes the log, then the bus.  The sends
+    of the node's loop and the receive thread share the writer under a lock."""
+
+    def __init__(self, bus: can.BusABC, logger: BusLogger, clock=None):
+        import threading
+        import time
+
+        self._bus, self._log = bus, logger
+        self._lock = threading.Lock()
+        self._clock = clock or time.time
+        self.sent = self.received = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+        logged = copy.copy(msg)
+        with self._lock:
+            logged.timestamp, logged.is_rx = self._clock(), False
+            self._log.on_message_received(logged)
+            self.sent += 1
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            with self._lock:
+                self._log.on_message_received(msg)
+                self.received += 1
+        return msg
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._log.stop()
+        self._bus.shutdown()
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+
+def log_bus(bus: can.BusABC, path: str | Path | None, channel: str | None = "vcan0", *,
+            where: str = "--bus-log") -> can.BusABC:
+    """``bus`` itself without a path, else a :class:`LoggedBus` writing ``path`` in the format of
+    its suffix, stamped with ``channel``.  Check the path first (:func:`check_bus_log_path`) so a
+    bad one fails before the bus is opened."""
+    if not path:
+        return bus
+    return LoggedBus(bus, open_bus_logger(path, channel, where=where))
+
+
 def find_bus_log(run: str | Path) -> Path:
     """``run`` itself if it is a log file, else the run folder's ``bus.<suffix>``."""
     run = Path(run)

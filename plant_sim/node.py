@@ -45,6 +45,7 @@ from btms_schema import BtmsError, ConfigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
 from dbc.bus import open_bus
+from dbc.buslog import check_bus_log_path, log_bus
 from dbc.node_runtime import (
     EXIT_USAGE,
     ArgumentParser,
@@ -449,10 +450,15 @@ def main(argv=None, prog: str = "btms plant") -> int:
                                                         "key file (mode 0600; overrides rig.secoc_key)")
     ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
                                       "other side, e.g. vcan1)")
+    ap.add_argument("--bus-log", metavar="PATH",
+                    help="log the frames this node sends and receives to PATH, format by suffix: .log (candump), "
+                         ".asc, .blf, .trc, .mf4; it receives only the IDs the DBC addresses to it (kernel "
+                         "filters on SocketCAN), so that is all its log holds of the others' frames")
     args = ap.parse_args(argv)
     stop = threading.Event()
     install_stop_handlers(stop)
     try:
+        log = args.bus_log and check_bus_log_path(args.bus_log, "--bus-log")   # bad suffix: exit 2 first
         scn = load_scenario_file(args.scenario)
         if args.channel:
             from dataclasses import replace
@@ -461,6 +467,7 @@ def main(argv=None, prog: str = "btms plant") -> int:
         plant_config(scn)                    # the plant's section, before the bus is touched
         verifier = secoc_verifier(args.secoc_key or scn.rig.secoc_key, scn)
         bus = open_bus(scn.rig, node="PLANT")      # only its IDs, kernel filters on SocketCAN
+        bus = log_bus(bus, log, scn.rig.channel)
     except BtmsError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
