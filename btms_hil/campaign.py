@@ -223,17 +223,20 @@ def run_scenarios(scenarios: list[Scenario], out: str | Path, *, scheduler: str 
     return rows
 
 
-def _run_on_dask(jobs, on_result, *, scheduler, workers, label: str, progress: bool, on_client=None) -> None:
-    """``run_one(*args, **kwargs)`` for every (args, kwargs, tag) on a Dask cluster (an existing
-    one, or a LocalCluster closed afterwards); ``on_result(tag, row)`` as each finishes, with a
-    progress bar.  The one loop the sweep and the campaign share."""
+def _run_on_dask(jobs, on_result, *, scheduler, workers, label: str, progress: bool, on_client=None,
+                 fn=None) -> None:
+    """``fn(*args, **kwargs)`` (default :func:`run_one`) for every (args, kwargs, tag) on a Dask
+    cluster (an existing one, or a LocalCluster closed afterwards); ``on_result(tag, row)`` as
+    each finishes, with a progress bar.  The one loop the sweep, the campaign and the findings
+    share (``fn`` must be importable by name in the workers: a module-level function)."""
+    fn = fn or run_one
     client, cluster = _client(scheduler, workers)
     from dask.distributed import as_completed
 
     try:
         if on_client:
             on_client(client)
-        futures = {client.submit(run_one, *args, pure=False, **kwargs): tag for args, kwargs, tag in jobs}
+        futures = {client.submit(fn, *args, pure=False, **kwargs): tag for args, kwargs, tag in jobs}
         bar = Progress(len(futures), label, enabled=progress)
         try:
             for fut in as_completed(futures):

@@ -1,9 +1,11 @@
 """The thesis's chapter-5 findings, each against a baseline that must behave differently.
 
-``btms findings [--parameters thesis public] [--out DIR] [--jobs N] [--readme README.md]``
+``btms findings [--parameters thesis public] [--out DIR] [--workers N | --scheduler ADDRESS] [--readme README.md]``
 (``--from-json FILE`` re-derives the verdicts and tables from the runs stored in an existing
 findings.json, without running) runs every finding's
-runs in a process pool and writes ``findings.json`` and ``findings.md`` (thesis value,
+runs on Dask (the campaign's loop, ``btms_hil.campaign._run_on_dask``: a LocalCluster of
+``--workers`` processes, default 2, or an existing cluster; ``--workers 1`` runs them here,
+one after another) and writes ``findings.json`` and ``findings.md`` (thesis value,
 ours, baseline, verdict).  A finding is *reproduced* only when our run shows the thesis's
 behaviour and the baseline does not (e.g. "the fan always on at 24 m/s keeps 40 degC on
 Calgary-Vancouver" needs the fan-off run to exceed 40 degC); otherwise the verdict says
@@ -25,9 +27,9 @@ import os
 import re
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from btms_schema import BtmsError
 from dbc.node_runtime import ArgumentParser
 
 LIMIT_C = 40.0
@@ -270,20 +272,33 @@ def sensitivity(runs: dict) -> list[dict]:
     return rows
 
 
-def run_all(parameters: str, jobs: int = 2, only: list[str] | None = None) -> dict:
+def run_all(parameters: str, workers: int = 2, only: list[str] | None = None, *, scheduler: str | None = None,
+            progress: bool = False) -> dict:
+    """Every run of one parameter set: on Dask (``scheduler``, or a LocalCluster of ``workers``
+    processes) unless ``workers`` is 1 without a scheduler.  ``jobs`` in the result is the number
+    of workers that ran them."""
     specs = run_specs(parameters)
     if only:
         specs = {k: v for k, v in specs.items() if k in only}
     t0 = time.perf_counter()
     keys = sorted(specs, key=lambda k: specs[k][0] != "mil")        # long MIL runs first
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = dict(zip(keys, pool.map(_run, [specs[k] for k in keys])))
+    if workers > 1 or scheduler:
+        from .campaign import _run_on_dask
+
+        done, used = {}, {"workers": workers}
+
+        def count_workers(client):
+            used["workers"] = len(client.scheduler_info()["workers"])
+
+        _run_on_dask([((specs[k],), {}, k) for k in keys], done.__setitem__, scheduler=scheduler, workers=workers,
+                     label=f"findings ({parameters})", progress=progress, on_client=count_workers, fn=_run)
+        results = {k: done[k] for k in keys}          # the committed JSON's order, whatever finished first
+        workers = used["workers"]
     else:
         results = {k: _run(specs[k]) for k in keys}
     wall = time.perf_counter() - t0
     return {"parameters": parameters, "runs": results, "wall_s": wall,
-            "load_avg": list(os.getloadavg()), "jobs": jobs}
+            "load_avg": list(os.getloadavg()), "jobs": workers}
 
 
 def _md_table(rows: list[dict], parameters: str) -> str:
@@ -353,7 +368,10 @@ def main(argv=None) -> int:
     ap.add_argument("--parameters", nargs="+", default=["thesis"], choices=("thesis", "public"),
                     help="parameter set(s) to run (default thesis)")
     ap.add_argument("--out", default="runs/findings", help="folder for findings.json and findings.md")
-    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--workers", "--jobs", type=int, default=2, dest="workers",
+                    help="Dask LocalCluster worker processes (default 2; 1: run here, one after another)")
+    ap.add_argument("--scheduler", help="run on an existing Dask cluster (tcp://HOST:8786) instead")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--readme", help="rewrite the findings block of this README from the results")
     ap.add_argument("--from-json", metavar="FILE",
                     help="render the tables (and --readme) from an existing findings.json instead of running")
@@ -371,12 +389,16 @@ def main(argv=None) -> int:
             update_readme(Path(args.readme), report)
             print(f"rewrote the findings block of {args.readme}")
         return 0
-    if args.jobs < 1:
-        print(f"btms findings: --jobs: must be >= 1 (got {args.jobs})", file=sys.stderr)
+    if args.workers < 1:
+        print(f"btms findings: --workers: must be >= 1 (got {args.workers})", file=sys.stderr)
         return 2
     report = {"sets": {}}
     for p in args.parameters:
-        rep = run_all(p, args.jobs)
+        try:
+            rep = run_all(p, args.workers, scheduler=args.scheduler, progress=not args.quiet)
+        except BtmsError as exc:          # e.g. no dask installed, an unreachable scheduler
+            print(f"btms findings: {exc}", file=sys.stderr)
+            return 2
         rep["findings"] = findings(rep["runs"])
         rep["sensitivity"] = sensitivity(rep["runs"])
         report["sets"][p] = rep

@@ -55,3 +55,17 @@ def test_committed_json_matches_a_recomputation(parameters, key):
     assert now["peak_temp_c"] == pytest.approx(then["peak_temp_c"], abs=0.05)
     assert now["time_above_limit_s"] == pytest.approx(then["time_above_limit_s"], abs=2.0)
     assert now["fan_effort_m2ps"] == pytest.approx(then["fan_effort_m2ps"], rel=5e-3, abs=1.0)
+
+
+def test_findings_on_dask_equal_the_serial_runs_in_the_committed_order():
+    """`btms findings` runs its cases on the campaign's Dask loop (LocalCluster of 2 workers):
+    the same runs as one after another in this process, the same numbers (wall times aside, to 1e-12)
+    and the committed JSON's key order, whichever run finished first."""
+    pytest.importorskip("dask.distributed")
+    serial = findings.run_all("thesis", 1, only=list(CHEAP))
+    dask = findings.run_all("thesis", 2, only=list(CHEAP))
+    assert dask["jobs"] == 2 and serial["jobs"] == 1
+    assert list(dask["runs"]) == list(serial["runs"]) == [k for k in REPORT["sets"]["thesis"]["runs"] if k in CHEAP]
+    for key, run in serial["runs"].items():       # to the last bits (another process: another libm path)
+        assert {k: v for k, v in dask["runs"][key].items() if k != "wall_s"} == \
+            pytest.approx({k: v for k, v in run.items() if k != "wall_s"}, rel=1e-12), key
