@@ -45,6 +45,7 @@ test-vcan: install
 bench: install
 	$(PY) benchmarks/bench_nmpc.py --json benchmarks/results.json
 	$(PY) benchmarks/hil_numbers.py --json benchmarks/hil_results.json
+	$(PY) benchmarks/bench_netns.py --json benchmarks/netns_results.json
 	$(PY) benchmarks/render.py
 
 bench-quick: install

@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/render.py            # rewrite both READMEs from the committed JSON
     .venv/bin/python benchmarks/render.py --check    # exit 1 if a README differs from what the JSON renders
 
-Inputs: benchmarks/results.json (``bench_nmpc.py --json``) and benchmarks/hil_results.json
-(``hil_numbers.py --json``).  Each README keeps its text; only the parts between
+Inputs: benchmarks/results.json (``bench_nmpc.py --json``), benchmarks/hil_results.json
+(``hil_numbers.py --json``) and benchmarks/netns_results.json (``bench_netns.py --json``).
+Each README keeps its text; only the parts between
 ``<!-- bench:begin NAME -->`` and ``<!-- bench:end NAME -->`` are generated.  Nothing here
 measures anything, so the output is a pure function of the JSON (tests/test_bench_numbers.py
 checks the committed READMEs against it).
@@ -24,6 +25,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results.json"
 HIL_RESULTS = HERE / "hil_results.json"
+NETNS_RESULTS = HERE / "netns_results.json"
 BENCH_README = HERE / "README.md"
 MAIN_README = ROOT / "README.md"
 
@@ -297,11 +299,49 @@ def block_headline(d, hil) -> str:
     return wrap(text)
 
 
-def blocks(bench, hil) -> dict[Path, dict[str, str]]:
+def _us(s) -> str:
+    return "-" if s is None else f"{s * 1e6:.0f}\u00a0µs"
+
+
+def block_netns(n) -> str:
+    """The udp_multicast rig in a private network namespace against bare python-can (bench_netns.py)."""
+    r, pp = n["rig"], {p["mode"]: p for p in n["ping_pong"]}
+    bare, notif = pp["direct"], pp["notifier"]
+    burst = next((p for m, p in pp.items() if m.startswith("notifier+burst")), None)
+    text = (f"udp_multicast rig in a private network namespace (`benchmarks/netns_results.json`, "
+            f"`{n['command']}`, {n['started']}, {n['host']['cpus']} CPUs shared with other sessions, load "
+            f"average {_load(n['load_start'])} at the start and {_load(n['load_end'])} at the end): "
+            f"{r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle'].upper()}, the rule-based thermostat, so "
+            f"the solver turnaround is {_us(r['turnaround_p50_s'])} p50) with the {r['plant_step_s'] * 1e3:g} ms "
+            f"plant step at {r['realtime_factor']:g}× real time ({r['achieved_factor']:.2f}× achieved): "
+            f"{r['plant_overruns']} of {r['plant_steps']} plant steps overran (target 0); the ECU's round trip "
+            f"(receive stamp of PLANT_STATUS to ECU_FAN_COMMAND sent) was {_us(r['round_trip_p50_s'])} p50, the "
+            f"rig's own overhead (round trip minus turnaround, per sample) {_us(r['overhead_p50_s'])} p50 = "
+            f"{n['overhead_over_ping_pong_p50']:.1f}× the bare python-can ping-pong round trip between two "
+            f"processes on the same bus ({_us(bare['rtt_p50_s'])} p50; target within 3×).")
+    if burst:
+        text += (f" Where it goes, measured in the same run: handing each frame from a python-can Notifier "
+                 f"thread to the main thread through a queue (the ECU node's structure) makes the bare round "
+                 f"trip {_us(notif['rtt_p50_s'])}; with the rig's traffic around it (five frames before each "
+                 f"trigger, a third process recording) {_us(burst['rtt_p50_s'])}; the application around the "
+                 f"controller takes {_us(r['app_overhead_p50_s'])} p50, and the CPU time of the per-frame work "
+                 f"is {_us(min(r['cpu_costs_s'].values()))}–{_us(max(r['cpu_costs_s'].values()))} per call, so "
+                 f"the rest is waiting for a CPU and for thread and process wake-ups")
+        if r.get("cpu_stall_share") is not None:
+            text += (f" (during the rig run some task on the host waited for a CPU "
+                     f"{100 * r['cpu_stall_share']:.0f} % of the time, /proc/pressure/cpu)")
+        text += "."
+    return wrap(text)
+
+
+def blocks(bench, hil, netns=None) -> dict[Path, dict[str, str]]:
+    main = {"headline": block_headline(bench, hil)}
+    if netns is not None:
+        main["netns"] = block_netns(netns)
     return {BENCH_README: {"scenarios": block_scenarios(bench), "noise": block_noise(bench),
                            "results": block_results(bench), "profile": block_profile(bench),
                            "cgmres": block_cgmres(bench)},
-            MAIN_README: {"headline": block_headline(bench, hil)}}
+            MAIN_README: main}
 
 
 def _marker(name):
@@ -317,10 +357,10 @@ def replace_block(text: str, name: str, body: str, where: str) -> str:
     return pat.sub(lambda _m: f"{begin}\n{body}\n{end}", text)
 
 
-def rendered(bench, hil) -> dict[Path, str]:
-    """Each README's full text as the JSON renders it."""
+def rendered(bench, hil, netns=None) -> dict[Path, str]:
+    """Each README's full text as the JSON renders it (the netns block only with ``netns``)."""
     out = {}
-    for path, parts in blocks(bench, hil).items():
+    for path, parts in blocks(bench, hil, netns).items():
         text = path.read_text()
         for name, body in parts.items():
             text = replace_block(text, name, body, str(path))
@@ -336,13 +376,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=RESULTS)
     ap.add_argument("--hil", type=Path, default=HIL_RESULTS)
+    ap.add_argument("--netns", type=Path, default=NETNS_RESULTS)
     ap.add_argument("--check", action="store_true", help="exit 1 if a README is not what the JSON renders")
     args = ap.parse_args(argv)
     bench = load_json(args.results)
     if bench is None:
         raise SystemExit(f"{args.results}: missing (run benchmarks/bench_nmpc.py --json {args.results})")
     drift = []
-    for path, text in rendered(bench, load_json(args.hil)).items():
+    for path, text in rendered(bench, load_json(args.hil), load_json(args.netns)).items():
         if path.read_text() != text:
             drift.append(path)
             if not args.check:

@@ -1,8 +1,9 @@
 """The published figures: README tables are what the committed JSON renders, and the
 JSON's non-timing numbers still come out of the code.
 
-benchmarks/results.json (``bench_nmpc.py --json``) and benchmarks/hil_results.json
-(``hil_numbers.py --json``) are the record of a measured run; benchmarks/render.py turns
+benchmarks/results.json (``bench_nmpc.py --json``), benchmarks/hil_results.json
+(``hil_numbers.py --json``) and benchmarks/netns_results.json (``bench_netns.py --json``) are
+the record of a measured run; benchmarks/render.py turns
 them into the generated parts of README.md and benchmarks/README.md.  Two checks:
 
 * drift: the committed READMEs equal what the committed JSON renders (exact);
@@ -39,6 +40,7 @@ def _module(name):
 render = _module("render")
 RESULTS = render.load_json(render.RESULTS)
 HIL = render.load_json(render.HIL_RESULTS)
+NETNS = render.load_json(render.NETNS_RESULTS)
 
 
 def test_committed_json_exists_and_is_a_full_run():
@@ -50,7 +52,7 @@ def test_committed_json_exists_and_is_a_full_run():
 @pytest.mark.parametrize("readme", [render.BENCH_README, render.MAIN_README],
                          ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_committed_readme_is_what_the_committed_json_renders(readme):
-    expected = render.rendered(RESULTS, HIL)[readme]
+    expected = render.rendered(RESULTS, HIL, NETNS)[readme]
     assert readme.read_text() == expected, (
         f"{readme.relative_to(ROOT)} drifted from the JSON: run .venv/bin/python benchmarks/render.py")
 
@@ -62,6 +64,21 @@ def test_render_reacts_to_the_json():
     row = next(r for r in changed["whole"] if r["solver"] == "fast" and r["n"] == 400)
     row["J"] *= 1.5
     assert render.rendered(changed, HIL)[render.BENCH_README] != render.rendered(RESULTS, HIL)[render.BENCH_README]
+
+
+def test_netns_json_is_a_full_run_and_its_block_reacts_to_it():
+    """The netns block comes from a whole-UDDS run of bench_netns.py (not --quick), and its
+    ratio is what the JSON's own numbers give; a changed number changes the README."""
+    import copy
+    assert NETNS is not None and not NETNS["quick"] and NETNS["load_start"] and NETNS["load_end"]
+    r = NETNS["rig"]
+    assert r["plant_finished"] and r["plant_time_s"] >= 1369 and r["controller"] == "rule_based"
+    bare = next(p for p in NETNS["ping_pong"] if p["mode"] == "direct")
+    assert NETNS["overhead_over_ping_pong_p50"] == pytest.approx(r["overhead_p50_s"] / bare["rtt_p50_s"])
+    changed = copy.deepcopy(NETNS)
+    changed["rig"]["plant_overruns"] += 1
+    assert render.rendered(RESULTS, HIL, changed)[render.MAIN_README] != \
+        render.rendered(RESULTS, HIL, NETNS)[render.MAIN_README]
 
 
 # ------------------------------------------------------------------ reproduction of the non-timing numbers

@@ -1,0 +1,333 @@
+#!/usr/bin/env python
+"""The udp_multicast rig in a private network namespace against a bare python-can ping-pong.
+
+    .venv/bin/python benchmarks/bench_netns.py --json benchmarks/netns_results.json   # whole UDDS (~3 min)
+    .venv/bin/python benchmarks/bench_netns.py --quick                               # 30 s of UDDS, ~20 s
+
+Everything runs inside one private network namespace (btms_hil.netns: only ``lo``), the way
+``btms hil --netns`` runs the rig:
+
+1. **bare ping-pong**: two OS processes on python-can's ``udp_multicast``; the pinger sends a
+   frame, the echo process sends it back under another ID, ``N`` times (one every 1 ms).  The
+   pinger measures the round trip (send -> reply received, two hops); the echo process its own
+   receive-to-send time (kernel receive time stamp -> after ``send``), the part of a round trip
+   one node adds.  Twice: the echo calling ``recv`` itself (``direct``), and the echo built like
+   the ECU node -- a python-can Notifier thread hands each frame through a queue to the main
+   thread, which sends (``notifier``): that difference is the hand-off's cost.
+2. **the rig**: ``btms hil --netns`` machinery (plant and ECU as two OS processes, the launcher
+   recording) on the whole UDDS with the 10 ms plant step at 10x real time and the rule-based
+   thermostat (its step costs microseconds, so the solver stays out of the measurement).  From
+   the run: plant overruns, the ECU's round trip (receive time stamp of the sample's
+   PLANT_STATUS -> its ECU_FAN_COMMAND sent) p50, the solver turnaround p50, and the rig's own
+   overhead per sample, round trip minus turnaround, p50 -- as a multiple of the bare ping-pong
+   round trip p50 (issue 11's target: within 3x) and of the bare echo's receive-to-send p50
+   (the same span without the rig); the application's share (step wall minus turnaround) is
+   split off.
+
+Timings are printed with the machine load (os.getloadavg) and written as JSON for
+benchmarks/render.py (the README's netns block); nothing is asserted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+PING_ID, PONG_ID, FILLER_ID = 0x7A0, 0x7A1, 0x7A2
+BURST = 5              # frames the plant sends before each PLANT_STATUS (MEASUREMENTS ... DIAG)
+RIG_SCENARIO = "udds_rule_based"
+RIG_FACTOR = 10.0
+PLANT_STEP_S = 0.01
+
+ECHO = r'''
+import json, queue, sys, threading, time
+import can
+group, port, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+bus = can.Bus(interface="udp_multicast", channel=group, port=port,
+              can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (%d, %d)])
+spans = []
+def echo(msg):
+    if msg.arbitration_id != %d:
+        return                          # a burst frame: received, not answered
+    bus.send(can.Message(arbitration_id=%d, data=msg.data, is_extended_id=False))
+    spans.append(time.time() - msg.timestamp)      # kernel receive stamp -> sent (same clock)
+print("ready", flush=True)
+if mode == "direct":
+    while (msg := bus.recv(3.0)) is not None:
+        echo(msg)
+else:                                   # the ECU node's structure: Notifier thread -> queue -> main thread
+    q = queue.SimpleQueue()
+    class L(can.Listener):
+        def on_message_received(self, msg):
+            q.put(msg)
+    notifier = can.Notifier(bus, [L()], timeout=0.05)
+    while True:
+        try:
+            msg = q.get(timeout=3.0)
+        except queue.Empty:
+            break
+        echo(msg)
+    notifier.stop()
+bus.shutdown()
+print(json.dumps(spans[1:]))            # the first one waited for the pinger to start
+''' % (PING_ID, FILLER_ID, PING_ID, PONG_ID)
+
+RECORDER = r'''
+import sys
+import can
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], port=int(sys.argv[2]))
+print("ready", flush=True)
+n = 0
+while bus.recv(3.0) is not None:
+    n += 1
+bus.shutdown()
+print(n)
+'''
+
+
+def _pct(xs, q) -> float:
+    return float(np.percentile(np.asarray(xs, float), q)) if len(xs) else float("nan")
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def ping_pong(n: int, mode: str, group: str, port: int, *, burst: int = 0) -> dict:
+    """``n`` round trips between this process and an echo process (``mode`` direct/notifier).
+    ``burst`` > 0: the rig's traffic pattern -- each ping follows ``burst`` frames the echo
+    receives but does not answer, and a third process records every frame (the launcher)."""
+    import can
+
+    echo = subprocess.Popen([sys.executable, "-c", ECHO, group, str(port), mode], stdout=subprocess.PIPE, text=True)
+    assert echo.stdout.readline().strip() == "ready"
+    recorder = None
+    if burst:
+        recorder = subprocess.Popen([sys.executable, "-c", RECORDER, group, str(port)], stdout=subprocess.PIPE,
+                                    text=True)
+        assert recorder.stdout.readline().strip() == "ready"
+    bus = can.Bus(interface="udp_multicast", channel=group, port=port,
+                  can_filters=[{"can_id": PONG_ID, "can_mask": 0x7FF, "extended": False}])
+    load = _load()
+    rtts, lost = [], 0
+    try:
+        for k in range(n + 1):
+            for _ in range(burst):
+                bus.send(can.Message(arbitration_id=FILLER_ID, data=bytes(8), is_extended_id=False))
+            t0 = time.perf_counter()
+            bus.send(can.Message(arbitration_id=PING_ID, data=k.to_bytes(8, "little"), is_extended_id=False))
+            reply = bus.recv(1.0)
+            t1 = time.perf_counter()
+            if reply is None:
+                lost += 1
+            elif k:                          # the first includes the echo's start
+                rtts.append(t1 - t0)
+            time.sleep(0.001)
+    finally:
+        bus.shutdown()
+    spans = json.loads(echo.communicate(timeout=30)[0].strip().splitlines()[-1])
+    recorded = int(recorder.communicate(timeout=30)[0].strip().splitlines()[-1]) if recorder else None
+    return {"mode": mode + (f"+burst{burst}+recorder" if burst else ""), "frames": n, "recorded": recorded,
+            "lost": lost, "load": load,
+            "rtt_p50_s": _pct(rtts, 50), "rtt_p99_s": _pct(rtts, 99),
+            "echo_p50_s": _pct(spans, 50), "echo_p99_s": _pct(spans, 99)}
+
+
+def cpu_stall_us() -> int | None:
+    """Pressure stall information: microseconds during which some runnable task waited for a CPU
+    (/proc/pressure/cpu 'some total'); None where the kernel has no PSI."""
+    try:
+        line = Path("/proc/pressure/cpu").read_text().splitlines()[0]
+    except (OSError, IndexError):
+        return None
+    return int(line.rsplit("total=", 1)[1])
+
+
+def rig(duration_s: float, out: Path) -> dict:
+    """``btms hil --netns`` (we are inside the namespace already) on UDDS, rule-based thermostat."""
+    import yaml
+
+    from btms_hil.hil import read_csv
+    from btms_hil.scenario import load_scenario
+
+    scn = load_scenario(RIG_SCENARIO)
+    data = scn.mapping()
+    data["plant"] = dict(data["plant"], step_s=PLANT_STEP_S)
+    data["rig"] = dict(data["rig"], realtime_factor=RIG_FACTOR)
+    if duration_s:
+        data["duration_s"] = duration_s
+    for key in ("cycle", "control_model"):        # packaged names stay names; files absolute
+        if data.get(key) and scn.resolve(data[key]).exists():
+            data[key] = str(scn.resolve(data[key]).resolve())
+    path = out / "scenario.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    load = _load()
+    stall0 = cpu_stall_us()
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(path), "--netns", "--quiet", "--out",
+                    str(out / "run")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    stall1 = cpu_stall_us()
+    run = out / "run"
+    rep = json.loads((run / "hil.json").read_text())
+    ecu = read_csv(run / "ecu.csv")
+    ok = ecu["meas_valid"] > 0.5
+    rt, ta, sw = ecu["round_trip_s"][ok], ecu["turnaround_s"][ok], ecu["step_wall_s"][ok]
+    plant = json.loads((run / "plant_summary.json").read_text())
+    h = rep["hil"]
+    return {"scenario": RIG_SCENARIO, "controller": "rule_based", "cycle": scn.cycle,
+            "plant_time_s": plant["plant_time_s"], "realtime_factor": RIG_FACTOR, "plant_step_s": PLANT_STEP_S,
+            "bus": rep["run"]["bus"], "mode": rep["run"]["mode"], "wall_s": wall, "load": load,
+            "load_end": _load(), "plant_wall_s": plant["wall_s"],
+            # share of the run's wall time in which some task on this host waited for a CPU
+            "cpu_stall_share": None if stall0 is None else (stall1 - stall0) * 1e-6 / wall,
+            "achieved_factor": plant["plant_time_s"] / plant["wall_s"], "plant_finished": plant["finished"],
+            "plant_overruns": h["plant_overruns"], "plant_steps": h["plant_steps"],
+            "lateness_p99_ms": h["lateness_p99_ms"], "samples": int(ok.sum()),
+            "round_trip_p50_s": _pct(rt, 50), "round_trip_p99_s": _pct(rt, 99),
+            "turnaround_p50_s": _pct(ta, 50), "overhead_p50_s": _pct(rt - ta, 50),
+            "overhead_p99_s": _pct(rt - ta, 99), "app_overhead_p50_s": _pct(sw - ta, 50),
+            "outside_app_p50_s": _pct(rt - sw, 50), "cmd_rejects": h["cmd_rejects"],
+            "meas_rejects": h["meas_rejects"], "max_abs_temp_diff_k": rep["comparison"]["max_abs_temp_diff_k"],
+            "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log)}
+
+
+def frame_costs(log: Path, n: int = 2000) -> dict:
+    """CPU time (thread time, median of ``n``) of the per-frame work on the rig's paths, on the
+    run's own frames (its bus log): the ECU's receive check of each plant frame (E2E check +
+    decode, ``MessageMonitor.check_message``, on the ECU's receive thread), the packing of a
+    frame (``Packer.pack`` + ``to_message``) and one ``udp_multicast`` send."""
+    import can
+
+    from dbc import MessageMonitor, Packer, load_database
+
+    db = load_database(None)
+    frames: dict[str, can.Message] = {}
+    for msg in can.LogReader(str(log)):
+        try:
+            frames.setdefault(db.get_message_by_frame_id(msg.arbitration_id).name, msg)
+        except KeyError:
+            continue
+    out = {}
+
+    def cpu(fn) -> float:
+        ts = []
+        for _ in range(n):
+            t0 = time.thread_time()
+            fn()
+            ts.append(time.thread_time() - t0)
+        return float(np.median(ts))
+
+    mon = MessageMonitor("ECU", db, realtime_factor=RIG_FACTOR)
+    for name, msg in frames.items():
+        if "ECU" in db.get_message_by_name(name).receivers:
+            out[f"check {name}"] = cpu(lambda m=msg: mon.check_message(m))
+    ecu, plant = Packer("ECU", db), Packer("PLANT", db)
+    out["pack ECU_FAN_COMMAND"] = cpu(lambda: ecu.pack("ECU_FAN_COMMAND", FanVelocityCmd=12.0, TemperingPowerCmd=0.0,
+                                                       ControllerMode=1, ControlStep=7).to_message())
+    out["pack PLANT_MEASUREMENTS"] = cpu(lambda: plant.pack("PLANT_MEASUREMENTS", ModuleTemp=30.0,
+                                                            InletAirTemp=25.0, CellCurrent=10.0).to_message())
+    from btms_hil.netns import run_group
+
+    group, port = run_group(f"bench-netns-send-{os.getpid()}")
+    bus = can.Bus(interface="udp_multicast", channel=group, port=port)
+    msg = frames.get("ECU_FAN_COMMAND") or next(iter(frames.values()))
+    out["udp_multicast send"] = cpu(lambda: bus.send(msg))
+    bus.shutdown()
+    return out
+
+
+def host() -> dict:
+    import can
+
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return dict(machine=platform.machine(), cpus=os.cpu_count(), python=platform.python_version(),
+                python_can=can.__version__, kernel=platform.release(), commit=commit)
+
+
+def measure(quick: bool) -> dict:
+    from btms_hil.netns import run_group
+
+    group, port = run_group(f"bench-netns-{os.getpid()}")
+    n = 500 if quick else 5000
+    data = {"schema": 1, "quick": quick, "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "command": "benchmarks/bench_netns.py" + (" --quick" if quick else " --json benchmarks/netns_results.json"),
+            "host": host(), "load_start": _load(),
+            "ping_pong": [ping_pong(n, mode, group, port) for mode in ("direct", "notifier")]
+            + [ping_pong(n, "notifier", group, port, burst=BURST)]}
+    with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
+        data["rig"] = rig(30.0 if quick else 0.0, Path(tmp))
+    data["load_end"] = _load()
+    bare = data["ping_pong"][0]
+    r = data["rig"]
+    data["overhead_over_ping_pong_p50"] = r["overhead_p50_s"] / bare["rtt_p50_s"]
+    data["overhead_over_echo_p50"] = r["overhead_p50_s"] / bare["echo_p50_s"]
+    return data
+
+
+def report(d: dict) -> list[str]:
+    us = lambda s: f"{s * 1e6:.0f} µs"          # noqa: E731
+    out = [f"# load average {d['load_start']} -> {d['load_end']} ({d['host']['cpus']} CPUs), python-can "
+           f"{d['host']['python_can']}, inside a private network namespace (only lo)"]
+    for p in d["ping_pong"]:
+        out.append(f"bare ping-pong ({p['mode']}) {p['frames']} frames, lost {p['lost']}: round trip p50 "
+                   f"{us(p['rtt_p50_s'])}, p99 {us(p['rtt_p99_s'])}; echo receive-to-send p50 "
+                   f"{us(p['echo_p50_s'])}, p99 {us(p['echo_p99_s'])} (load {p['load'][0]:.2f})")
+    r = d["rig"]
+    out += [f"rig: {r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle']}), {r['plant_step_s'] * 1e3:g} ms "
+            f"plant step at {r['realtime_factor']:g}x ({r['achieved_factor']:.2f}x achieved, finished "
+            f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
+            f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI)",
+            f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps, lateness p99 "
+            f"{r['lateness_p99_ms']:.2f} ms; rejects cmd {r['cmd_rejects']} meas {r['meas_rejects']}",
+            f"  {r['samples']} samples: round trip p50 {us(r['round_trip_p50_s'])} (p99 {us(r['round_trip_p99_s'])}), "
+            f"turnaround p50 {us(r['turnaround_p50_s'])}, overhead (round trip - turnaround) p50 "
+            f"{us(r['overhead_p50_s'])} (p99 {us(r['overhead_p99_s'])})",
+            f"  of it: application around the controller p50 {us(r['app_overhead_p50_s'])}, receive + hand-off + "
+            f"send p50 {us(r['outside_app_p50_s'])}",
+            "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items()),
+            f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target <= 3x); "
+            f"/ bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="500 pings, 30 s of UDDS (seconds, not minutes)")
+    ap.add_argument("--json", type=Path, help="write the numbers here (benchmarks/netns_results.json for the README)")
+    args = ap.parse_args(argv)
+    from btms_hil import netns
+
+    if not netns.inside():
+        why = netns.unavailable()
+        if why:
+            print(f"bench_netns: no private network namespace here: {why}", file=sys.stderr)
+            return 2
+        return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
+                                                 *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
+    data = measure(args.quick)
+    print("\n".join(report(data)))
+    if args.json:
+        args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")
+        print(f"# written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
