@@ -134,6 +134,7 @@ def rx_stats(bus: can.BusABC) -> RxStats:
     getsockopt(SO_MEMINFO)[SK_MEMINFO_DROPS] (Linux >= 4.6) whenever asked.  Other
     interfaces expose no drop counter (``None``): python-can's virtual bus has an unbounded
     queue and drops nothing."""
+    bus = getattr(bus, "wrapped", bus)          # a dbc.buslog.LoggedBus: the bus it logs
     sock = _raw_socket(bus)
     # python-can marks a socketcan bus _is_filtered even for "no filters" (it installs a
     # match-all filter then): the kernel filters only when filters were given

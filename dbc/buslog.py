@@ -117,13 +117,13 @@ class LoggedBus:
         import threading
         import time
 
-        self._bus, self._log = bus, logger
+        self.wrapped, self._log = bus, logger
         self._lock = threading.Lock()
         self._clock = clock or time.time
         self.sent = self.received = 0
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._bus.send(msg, timeout)
+        self.wrapped.send(msg, timeout)
         logged = copy.copy(msg)
         with self._lock:
             logged.timestamp, logged.is_rx = self._clock(), False
@@ -131,7 +131,7 @@ class LoggedBus:
             self.sent += 1
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        msg = self._bus.recv(timeout)
+        msg = self.wrapped.recv(timeout)
         if msg is not None:
             with self._lock:
                 self._log.on_message_received(msg)
@@ -141,10 +141,10 @@ class LoggedBus:
     def shutdown(self) -> None:
         with self._lock:
             self._log.stop()
-        self._bus.shutdown()
+        self.wrapped.shutdown()
 
     def __getattr__(self, name):
-        return getattr(self._bus, name)
+        return getattr(self.wrapped, name)
 
 
 def log_bus(bus: can.BusABC, path: str | Path | None, channel: str | None = "vcan0", *,

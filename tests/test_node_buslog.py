@@ -83,6 +83,7 @@ def _receives(db, node: str) -> set[str]:
 def test_plant_log_holds_what_the_plant_sent_and_only_its_own_ids_received(nodes):
     summary = json.loads((nodes / "plant" / "plant_summary.json").read_text())
     assert summary["finished"]
+    assert summary["receive"]["rx"]["interface"] == "UdpMulticastBus"     # the logged bus, not the logger
     db, frames = _frames(nodes / "plant.asc")
     sent = Counter(name for msg, name, _ in frames if not msg.is_rx)
     received = Counter(name for msg, name, _ in frames if msg.is_rx)
