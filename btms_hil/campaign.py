@@ -284,8 +284,8 @@ def _client(scheduler: str | None, workers: int | None):
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
-        raise ConfigError("btms campaign: needs dask distributed and pyarrow "
-                          "(pip install 'btms-hil[campaign]')") from None
+        raise ConfigError("Dask: needs dask distributed and pyarrow (pip install 'btms-hil[campaign]'; "
+                          "btms findings and btms sweep run without it with --workers 1 / no --workers)") from None
     if scheduler:
         return Client(scheduler, timeout=30), None
     n = workers or os.cpu_count() or 1

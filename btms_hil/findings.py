@@ -390,7 +390,7 @@ def main(argv=None) -> int:
             print(f"rewrote the findings block of {args.readme}")
         return 0
     if args.workers < 1:
-        print(f"btms findings: --workers: must be >= 1 (got {args.workers})", file=sys.stderr)
+        print(f"btms findings: --workers (--jobs): must be >= 1 (got {args.workers})", file=sys.stderr)
         return 2
     report = {"sets": {}}
     for p in args.parameters:
