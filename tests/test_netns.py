@@ -55,8 +55,9 @@ for k in range({n}):
     frame = packer.pack("PLANT_MEASUREMENTS", ModuleTemp=25.0 + 0.01 * (k % 3000), InletAirTemp=25.0,
                         CellCurrent=10.0)
     bus.send(frame.to_message())
-    if k % 200 == 199:
-        time.sleep(0.002)      # let the recorder drain its socket buffer
+    if k % 10 == 9:
+        time.sleep(0.01)       # ~1000 frames/s: the recorder's socket buffer (~270 frames) then
+                               # rides out ~0.25 s without the CPU on a loaded host (bursts of 200 did not)
 bus.shutdown()
 """], capture_output=True, text=True)
 received, distinct = map(int, recorder.communicate(timeout=60)[0].split())
