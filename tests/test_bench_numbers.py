@@ -17,27 +17,19 @@ them into the generated parts of README.md and benchmarks/README.md.  Two checks
 """
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import pytest
+from _bench import bench_module
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "benchmarks"
 REL_J, ABS_DJ, COUNT = 1e-6, 1e-6, 2
 
 
-def _module(name):
-    spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
-render = _module("render")
+render = bench_module("render")
 RESULTS = render.load_json(render.RESULTS)
 HIL = render.load_json(render.HIL_RESULTS)
 NETNS = render.load_json(render.NETNS_RESULTS)
@@ -84,7 +76,7 @@ def test_netns_json_is_a_full_run_and_its_block_reacts_to_it():
 # ------------------------------------------------------------------ reproduction of the non-timing numbers
 @pytest.fixture(scope="module")
 def bench():
-    return _module("bench_nmpc")
+    return bench_module("bench_nmpc")
 
 
 @pytest.fixture(scope="module")

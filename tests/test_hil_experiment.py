@@ -10,27 +10,19 @@ short runs and compared with a relative tolerance of 1e-6 (room for another libm
 from __future__ import annotations
 
 import copy
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+from _bench import bench_module
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "benchmarks"
-THESIS_TEXT = Path("/work/shared/seed/000_bc3ab154bd966a41.txt")
+THESIS_TEXT = ROOT / "tests" / "data" / "thesis_excerpts.txt"   # copied from the seed, provenance inside
 
 
-def _module(name):
-    spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
-render = _module("render")
-experiment = _module("hil_experiment")
+render = bench_module("render")
+experiment = bench_module("hil_experiment")
 EXP = render.load_json(render.EXPERIMENT_RESULTS)
 
 
@@ -65,7 +57,6 @@ def test_the_json_is_the_experiment_the_readme_describes():
         assert r["duration_s"] >= experiment.experiment_scenario(run_id).drive_cycle().duration_s
 
 
-@pytest.mark.skipif(not THESIS_TEXT.is_file(), reason="the thesis's text is not on this machine")
 def test_the_quoted_statement_is_the_thesis_s():
     """The README quotes the thesis word for word (its text writes the unit in LaTeX)."""
     flat = " ".join(THESIS_TEXT.read_text().split()).replace("$", "")
