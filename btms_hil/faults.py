@@ -84,7 +84,8 @@ class LossFault(_FrameFault):
 
 @dataclass(frozen=True)
 class DelayFault(_FrameFault):
-    """Every frame delayed by ``delay_s`` plus a uniform jitter in [0, ``jitter_s``] (plant s)."""
+    """Every frame delayed by ``delay_s`` plus a uniform jitter in [0, ``jitter_s``] (plant s).  The
+    jitter reorders frames of different IDs; one ID's frames keep their order (per-ID FIFO)."""
 
     delay_s: float = spec(0.01, range=(0.0, 10.0))
     jitter_s: float = spec(0.0, range=(0.0, 10.0))
@@ -219,6 +220,7 @@ class Gateway:
         self._burst = {i: 0 for i in range(len(self.faults))}
         self._stuck: dict[int, bytes] = {}
         self._held: dict[str, can.Message | None] = {"to_ecu": None, "to_plant": None}
+        self._release: dict[tuple[str, int], float] = {}   # (direction, ID) -> its last delayed release
         self._sensor0: dict[int, float] = {}
         self._packer = Packer("PLANT", self.db)
         self._spoof_packer = Packer("ECU", self.db)
@@ -399,8 +401,13 @@ class Gateway:
                 elif held is not None:
                     self._held[direction] = None
                     frames = frames + [held]
-        if delay_s > 0:
-            at = self.clock() + delay_s / self.rtf
+        # One ID's frames leave in arrival order (a store-and-forward gateway queues per ID): the
+        # jitter reorders across IDs only, even when frames arrive back to back after a stall.
+        key = (direction, msg.arbitration_id)
+        now = self.clock()
+        at = max(now + delay_s / self.rtf, self._release.get(key, 0.0))
+        if at > now:
+            self._release[key] = at
             for fr in frames:
                 self._later(at, direction, fr)
         else:

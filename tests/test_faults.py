@@ -173,6 +173,31 @@ def test_stuck_frame_is_a_byte_exact_replay_and_the_message_times_out():
     assert not mon.is_valid("PLANT_MEASUREMENTS", 1.9)
 
 
+def test_delay_jitter_reorders_across_ids_never_within_one():
+    """The delay fault's jitter may reorder frames of different IDs, never two frames of one ID
+    (a store-and-forward gateway keeps each ID's queue): frames that reach the gateway back to back
+    (a stalled sender or thread) still leave it in counter order.  That stall is how the suite's
+    delay_jitter case once counted 8 sequence rejects at load 0.4."""
+    pair = _Pair([{"kind": "delay", "delay_s": 0.02, "jitter_s": 0.03, "seed": 4}])
+    try:
+        pk = Packer("PLANT")
+        for _ in range(32):                   # a burst: 2 x 16 counters, no gap between frames
+            pair.plant.send(_meas(pk, 30.0))
+            pair.plant.send(pk.pack("PLANT_DIAG", CmdRejectCount=0, PlantOverruns=0, StepJitterMax=0.0).to_message())
+        got = pair.drain(pair.ecu)
+    finally:
+        pair.close()
+    assert len(got) == 64
+    meas_id = _meas(Packer("PLANT")).arbitration_id
+    kinds = [m.arbitration_id == meas_id for m in got]
+    assert kinds != [True, False] * 32                 # the jitter did reorder across the two IDs
+    mon = MessageMonitor("ECU")
+    for i, m in enumerate(got):
+        mon.update(m.arbitration_id, m.data, i * 0.001)
+    assert mon.accepted("PLANT_MEASUREMENTS") == 32 and mon.accepted("PLANT_DIAG") == 32
+    assert mon.reject_total() == 0
+
+
 # ------------------------------------------------------------------ the packaged suite
 
 def test_packaged_cases_validate():
