@@ -201,7 +201,47 @@ def rig(duration_s: float, out: Path) -> dict:
             "overhead_p99_s": _pct(rt - ta, 99), "app_overhead_p50_s": _pct(sw - ta, 50),
             "outside_app_p50_s": _pct(rt - sw, 50), "cmd_rejects": h["cmd_rejects"],
             "meas_rejects": h["meas_rejects"], "max_abs_temp_diff_k": rep["comparison"]["max_abs_temp_diff_k"],
-            "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log)}
+            "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log),
+            **({"stages": stages(run)} if (run / "ecu_stages.csv").exists() else {})}
+
+
+#: (label, later column, earlier column) of the ECU's path of one sample (ecu_ctrl.node.TRACE_COLUMNS)
+ECU_STAGES = (("kernel stamp -> rx callback", "callback", "stamp"), ("E2E check + decode", "checked", "callback"),
+              ("sampling rule -> queue put", "put", "checked"), ("queue put -> main thread got", "got", "put"),
+              ("main: checks, sample assembled", "assembled", "got"), ("application step", "stepped", "assembled"),
+              ("pack", "packed", "stepped"), ("bus.send", "sent", "packed"), ("total: stamp -> sent", "sent", "stamp"))
+#: the plant's step (plant_sim.node.TRACE_COLUMNS)
+PLANT_STAGES = (("wake-up lateness", "woke", "deadline"), ("command + measurement", "chosen", "woke"),
+                ("frames (pack + send)", "sent", "chosen"), ("CSV row", "recorded", "sent"),
+                ("physics", "stepped", "recorded"), ("total: deadline -> done", "stepped", "deadline"))
+
+
+def _read_stages(path: Path) -> dict[str, np.ndarray]:
+    rows = path.read_text().splitlines()
+    cols = rows[0].split(",")
+    a = np.array([[float(v) for v in r.split(",")] for r in rows[1:]], float).reshape(-1, len(cols))
+    return {c: a[:, i] for i, c in enumerate(cols)}
+
+
+def stages(run: Path) -> dict:
+    """p50/p99 (s) of each stage of the ECU's sample path and of the plant's step, from the nodes'
+    BTMS_STAGE_TRACE files; the plant's also for its overrun steps alone."""
+    e, p = _read_stages(run / "ecu_stages.csv"), _read_stages(run / "plant_stages.csv")
+    out = {"ecu": {}, "plant": {}, "plant_overrun_steps": {}}
+    for label, b, a in ECU_STAGES:
+        d = e[b] - e[a]
+        out["ecu"][label] = [_pct(d, 50), _pct(d, 99)]
+    out["ecu"]["share of samples the main thread was already waiting"] = float(np.mean(e["wait"] < e["put"]))
+    out["ecu"]["samples"] = int(len(e["k"]))
+    wall_step = float(np.median(np.diff(p["deadline"]))) if len(p["deadline"]) > 1 else float("nan")
+    over = p["stepped"] > p["deadline"] + wall_step
+    for label, b, a in PLANT_STAGES:
+        d = p[b] - p[a]
+        out["plant"][label] = [_pct(d, 50), _pct(d, 99)]
+        out["plant_overrun_steps"][label] = [_pct(d[over], 50), _pct(d[over], 99)]
+    out["plant"]["of it packing"] = [_pct(p["pack_s"], 50), _pct(p["pack_s"], 99)]
+    out["plant"]["steps"], out["plant"]["overrun steps"] = int(len(p["k"])), int(over.sum())
+    return out
 
 
 def frame_costs(log: Path, n: int = 2000) -> dict:
@@ -261,9 +301,15 @@ def host() -> dict:
                 python_can=can.__version__, kernel=platform.release(), commit=commit)
 
 
-def measure(quick: bool) -> dict:
+def measure(quick: bool, rig_only_s: float = 0.0) -> dict:
     from btms_hil.netns import run_group
 
+    if rig_only_s:
+        data = {"quick": True, "load_start": _load(), "host": host()}
+        with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
+            data["rig"] = rig(rig_only_s, Path(tmp))
+        data["load_end"] = _load()
+        return data
     group, port = run_group(f"bench-netns-{os.getpid()}")
     n = 500 if quick else 5000
     data = {"schema": 1, "quick": quick, "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -285,11 +331,15 @@ def report(d: dict) -> list[str]:
     us = lambda s: f"{s * 1e6:.0f} µs"          # noqa: E731
     out = [f"# load average {d['load_start']} -> {d['load_end']} ({d['host']['cpus']} CPUs), python-can "
            f"{d['host']['python_can']}, inside a private network namespace (only lo)"]
-    for p in d["ping_pong"]:
+    for p in d.get("ping_pong", []):
         out.append(f"bare ping-pong ({p['mode']}) {p['frames']} frames, lost {p['lost']}: round trip p50 "
                    f"{us(p['rtt_p50_s'])}, p99 {us(p['rtt_p99_s'])}; echo receive-to-send p50 "
                    f"{us(p['echo_p50_s'])}, p99 {us(p['echo_p99_s'])} (load {p['load'][0]:.2f})")
     r = d["rig"]
+    for node, st in r.get("stages", {}).items():
+        out.append(f"  stages {node} (p50 / p99):")
+        out += [f"    {k:52s} " + (f"{us(v[0]):>8s} / {us(v[1]):>8s}" if isinstance(v, list) else f"{v:g}")
+                for k, v in st.items()]
     out += [f"rig: {r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle']}), {r['plant_step_s'] * 1e3:g} ms "
             f"plant step at {r['realtime_factor']:g}x ({r['achieved_factor']:.2f}x achieved, finished "
             f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
@@ -301,9 +351,10 @@ def report(d: dict) -> list[str]:
             f"{us(r['overhead_p50_s'])} (p99 {us(r['overhead_p99_s'])})",
             f"  of it: application around the controller p50 {us(r['app_overhead_p50_s'])}, receive + hand-off + "
             f"send p50 {us(r['outside_app_p50_s'])}",
-            "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items()),
-            f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target <= 3x); "
-            f"/ bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x"]
+            "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items())]
+    if "overhead_over_ping_pong_p50" in d:
+        out.append(f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target "
+                   f"<= 3x); / bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x")
     return out
 
 
@@ -311,8 +362,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="500 pings, 30 s of UDDS (seconds, not minutes)")
     ap.add_argument("--json", type=Path, help="write the numbers here (benchmarks/netns_results.json for the README)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also time each stage of the ECU's sample path and of the plant's step (the nodes' "
+                         "BTMS_STAGE_TRACE records) and print their p50/p99")
+    ap.add_argument("--rig-only", type=float, default=0.0, metavar="S",
+                    help="only the rig, on S seconds of UDDS (no ping-pong; for the stage timings)")
     args = ap.parse_args(argv)
     from btms_hil import netns
+    from dbc.node_runtime import STAGE_TRACE_ENV
+
+    if args.stages:
+        os.environ[STAGE_TRACE_ENV] = "1"          # inherited by the launcher and its nodes
 
     if not netns.inside():
         why = netns.unavailable()
@@ -321,7 +381,7 @@ def main(argv=None) -> int:
             return 2
         return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
                                                  *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
-    data = measure(args.quick)
+    data = measure(args.quick, args.rig_only)
     print("\n".join(report(data)))
     if args.json:
         args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")

@@ -47,7 +47,7 @@ import numpy as np
 from btms_schema import BtmsError, ConfigError, RigError
 from dbc import check_log
 from dbc.bus import open_bus
-from dbc.node_runtime import EXIT_USAGE, ArgumentParser, WatchedNotifier, add_rt_priority, write_json
+from dbc.node_runtime import EXIT_USAGE, ArgumentParser, PollingReader, add_rt_priority, write_json
 
 from .mil import MilResult, run_mil
 from .progress import Progress
@@ -106,6 +106,13 @@ def _ecu_priority(rt_priority: int) -> int:
     return max(rt_priority - 1, 1) if rt_priority else 0
 
 
+#: the recorder reads the bus every 10 ms (dbc.node_runtime.PollingReader): woken by no frame, it
+#: never competes with the plant and the ECU inside their sends; 4 MiB of socket buffer hold seconds
+#: of the rig's frames (~600 frames/s at 10x) should it be starved meanwhile
+RECORDER_POLL_S = 0.01
+RECORDER_RCVBUF_BYTES = 4 << 20
+
+
 class _Recorder:
     """The bus recorder: the launcher's own bus connection, every frame to ``rig.bus_log`` in
     the format of its suffix (dbc.buslog), stamped with the scenario's channel name."""
@@ -113,9 +120,9 @@ class _Recorder:
     def __init__(self, rig, out: Path):
         from dbc.buslog import open_bus_logger
 
-        self.bus = open_bus(rig)
+        self.bus = open_bus(rig, rcvbuf_bytes=RECORDER_RCVBUF_BYTES)
         self.writer = open_bus_logger(out / rig.bus_log, channel=rig.channel)
-        self.notifier = WatchedNotifier(self.bus, [self.writer], timeout=0.05)
+        self.notifier = PollingReader(self.bus, [self.writer], RECORDER_POLL_S)
 
     def close(self) -> None:
         self.notifier.stop()

@@ -5,9 +5,9 @@ Both processes open their bus through :func:`open_bus`, so moving the ECU from
 ``channel`` in the scenario's ``rig:`` section (btms_schema.scenario.RigConfig), not of code
 (python-can's ``can.Bus(interface=..., channel=...)`` habit).  A node opens its bus with
 ``open_bus(cfg, node="ECU")``: it then receives only the IDs the DBC addresses to it (kernel
-filters on SocketCAN), through an enlarged socket buffer, and :func:`rx_stats` says how many
-frames the kernel dropped.  A missing SocketCAN device is reported in one line that says how to
-create it; callers exit with status 2.
+filters on SocketCAN, a BPF socket filter on udp_multicast), through an enlarged socket
+buffer, and :func:`rx_stats` says how many frames the kernel dropped.  A missing SocketCAN
+device is reported in one line that says how to create it; callers exit with status 2.
 """
 from __future__ import annotations
 
@@ -84,7 +84,87 @@ def open_bus(cfg: RigConfig, *, node: str | None = None, db=None, rcvbuf_bytes: 
         raise BusUnavailable(f"CAN bus {cfg.interface}:{cfg.channel} cannot be opened: {exc}") from None
     if rcvbuf_bytes is not None:
         set_receive_buffer(bus, rcvbuf_bytes)
+    if node is not None:
+        attach_udp_filter(bus, extra["can_filters"])     # udp_multicast: the same IDs, in the kernel too
     return bus
+
+
+# -- kernel filters for python-can's udp_multicast bus
+#
+# python-can filters udp_multicast frames in recv(), in Python: every process on the group wakes
+# for every frame, its own included (on lo a sender always receives its own datagrams, whatever
+# IP_MULTICAST_LOOP says).  A classic BPF socket filter (SO_ATTACH_FILTER) drops, in the kernel,
+# the frames whose arbitration_id is not one the node receives -- the udp_multicast analogue of
+# CAN_RAW_FILTER.  It reads python-can 4.x's msgpack layout (can.interfaces.udp_multicast.utils.
+# pack_message: a map of 11 entries, "timestamp" as a float64 first, then "arbitration_id");
+# a datagram of any other shape is passed up (python-can's own filter still applies), so the
+# kernel filter can only drop what recv() would have dropped.
+SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+_UDP_HEADER = 8                       # a UDP socket's filter sees the UDP header before the payload
+_BPF_LD_B, _BPF_LD_H, _BPF_LD_W, _BPF_LD_LEN = 0x30, 0x28, 0x20, 0x80     # BPF_LD|size|BPF_ABS, BPF_LEN
+_BPF_JEQ, _BPF_JGE, _BPF_JA, _BPF_RET = 0x15, 0x35, 0x05, 0x06
+_ACCEPT, _DROP = 0xFFFFFFFF, 0
+#: msgpack bytes the filter checks: fixmap(11), fixstr(9) "timestamp", float64, fixstr(14) "arbitration_id"
+_MSGPACK_SIGNATURE = ((0, 0x8B), (1, 0xA9), (11, 0xCB), (20, 0xAE))
+_ID_TYPE_AT, _ID_AT = 35, 36          # the id's msgpack type byte, then its value (uint8/16/32)
+
+
+def udp_filter_program(ids) -> list[tuple[int, int, int, int]]:
+    """Classic BPF (code, jt, jf, k) that accepts a python-can udp_multicast datagram whose
+    arbitration_id is in ``ids`` or whose layout it does not know, and drops the others."""
+    ids = sorted(set(int(i) for i in ids))
+    u = _UDP_HEADER
+    prog: list = [(_BPF_LD_LEN, 0, 0, 0), (_BPF_JGE, 0, "accept", u + _ID_AT + 4)]     # too short: pass up
+    for off, byte in _MSGPACK_SIGNATURE:
+        prog += [(_BPF_LD_B, 0, 0, u + off), (_BPF_JEQ, 0, "accept", byte)]
+    # the id: positive fixint (the type byte is the value), uint8 (0xcc), uint16 (0xcd), uint32 (0xce)
+    prog += [(_BPF_LD_B, 0, 0, u + _ID_TYPE_AT), (_BPF_JGE, 0, "compare", 0x80),
+             (_BPF_JEQ, 0, "u16", 0xCC), (_BPF_LD_B, 0, 0, u + _ID_AT), (_BPF_JA, 0, 0, "compare"),
+             "u16", (_BPF_JEQ, 0, "u32", 0xCD), (_BPF_LD_H, 0, 0, u + _ID_AT), (_BPF_JA, 0, 0, "compare"),
+             "u32", (_BPF_JEQ, 0, "accept", 0xCE), (_BPF_LD_W, 0, 0, u + _ID_AT),
+             "compare", *[(_BPF_JEQ, "accept", 0, i) for i in ids], (_BPF_RET, 0, 0, _DROP),
+             "accept", (_BPF_RET, 0, 0, _ACCEPT)]
+    labels, code = {}, []
+    for ins in prog:                        # a string is a label: the position of the next instruction
+        if isinstance(ins, str):
+            labels[ins] = len(code)
+        else:
+            code.append(ins)
+
+    def rel(x, pc):                         # jumps are forward, relative to the next instruction
+        return labels[x] - pc - 1 if isinstance(x, str) else x
+
+    out = []
+    for pc, (op, jt, jf, k) in enumerate(code):
+        out.append((op, 0, 0, rel(k, pc)) if op == _BPF_JA else (op, rel(jt, pc), rel(jf, pc), k))
+    assert all(0 <= jt <= 255 and 0 <= jf <= 255 for _, jt, jf, _ in out)
+    return out
+
+
+def _udp_socket(bus: can.BusABC) -> socket.socket | None:
+    """The UDP socket of a python-can udp_multicast bus, else None."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    return sock if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM else None
+
+
+def attach_udp_filter(bus: can.BusABC, can_filters) -> bool:
+    """Install :func:`udp_filter_program` for ``can_filters`` (exact standard-ID matches, the
+    shape :func:`can_filters_for` returns) on a udp_multicast bus; False (python-can filters in
+    recv() alone) on other interfaces, other filter shapes or a kernel that refuses it."""
+    import ctypes
+
+    sock = _udp_socket(bus)
+    if sock is None or not can_filters or any(f.get("can_mask") != STANDARD_ID_MASK or f.get("extended") is not False
+                                              or not 0 <= f["can_id"] <= STANDARD_ID_MASK for f in can_filters):
+        return False
+    prog = udp_filter_program(f["can_id"] for f in can_filters)
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in prog))
+    try:   # struct sock_fprog {unsigned short len; struct sock_filter *filter;}: the kernel copies the code
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HP", len(prog), ctypes.addressof(code)))
+    except OSError:
+        return False
+    bus._btms_kernel_filter = True
+    return True
 
 
 def _raw_socket(bus: can.BusABC) -> socket.socket | None:
@@ -98,7 +178,7 @@ def set_receive_buffer(bus: can.BusABC, nbytes: int) -> int | None:
     (getsockopt, i.e. doubled for its bookkeeping), None on other interfaces.  SO_RCVBUFFORCE
     (root/CAP_NET_ADMIN) may exceed net.core.rmem_max; without it the kernel caps the request
     silently at rmem_max, which the returned value shows."""
-    sock = _raw_socket(bus)
+    sock = _raw_socket(bus) or _udp_socket(bus)
     if sock is None:
         return None
     if not 1024 <= nbytes <= 1 << 30:
@@ -135,6 +215,10 @@ def rx_stats(bus: can.BusABC) -> RxStats:
     interfaces expose no drop counter (``None``): python-can's virtual bus has an unbounded
     queue and drops nothing."""
     bus = getattr(bus, "wrapped", bus)          # a dbc.buslog.LoggedBus: the bus it logs
+    udp = _udp_socket(bus)
+    if udp is not None:                         # udp_multicast: the BPF pre-filter, the socket's own drops
+        return RxStats(type(bus).__name__, bool(getattr(bus, "_btms_kernel_filter", False)),
+                       udp.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF), socket_drops(udp))
     sock = _raw_socket(bus)
     # python-can marks a socketcan bus _is_filtered even for "no filters" (it installs a
     # match-all filter then): the kernel filters only when filters were given

@@ -14,7 +14,6 @@ import threading
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 
 from btms_schema import ConfigError, RigError
@@ -47,18 +46,44 @@ def add_rt_priority(ap: argparse.ArgumentParser, who: str = "the loop") -> None:
                     help=f"run {who} under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
 
 
-class WatchedNotifier(can.Notifier):
-    """A python-can Notifier whose receive thread is watched: ``check()`` (called by the node
-    every cycle) raises RigError once the thread has died, instead of the node running on
-    without input."""
+class PollingReader:
+    """A bus reader that wakes every ``interval_s`` and reads, with their receive time stamps,
+    the frames that queued on the bus meanwhile -- the bus recorder's way.  A reader blocked on
+    the socket (a Notifier) is woken by every frame, i.e. inside the plant's and the ECU's sends,
+    and competes with them for a CPU exactly while they are busy (benchmarks/bench_netns.py
+    --stages); a recorder must see every frame, not at once.  ``check()`` raises RigError once
+    the thread died, ``stop()`` reads what is left and joins it."""
+
+    def __init__(self, bus, listeners, interval_s: float = 0.01):
+        self.bus, self.listeners, self.interval_s = bus, list(listeners), float(interval_s)
+        self.exception: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="btms-bus-reader", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while (msg := self.bus.recv(0.0)) is not None:
+            for listener in self.listeners:
+                listener.on_message_received(msg)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.wait(self.interval_s):
+                self._drain()
+            self._drain()
+        except Exception as exc:  # noqa: BLE001 - handed to check(), which raises it as RigError
+            self.exception = exc
 
     def check(self) -> None:
-        exc = getattr(self, "exception", None)
-        if exc is not None:
-            raise RigError(f"the CAN receive thread stopped: {type(exc).__name__}: {exc}") from exc
-        threads = getattr(self, "_readers", [])
-        if not self.stopped and any(isinstance(t, threading.Thread) and not t.is_alive() for t in threads):
-            raise RigError("the CAN receive thread stopped without an exception")
+        if self.exception is not None:
+            raise RigError(f"the bus reader stopped: {type(self.exception).__name__}: {self.exception}") \
+                from self.exception
+        if not self._stop.is_set() and not self._thread.is_alive():
+            raise RigError("the bus reader stopped without an exception")
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -162,6 +187,36 @@ class EventLog:
     def close(self) -> None:
         if self._csv:
             self._csv.close()
+
+
+#: environment switch of :class:`StageTrace` (benchmarks/bench_netns.py --stages sets it)
+STAGE_TRACE_ENV = "BTMS_STAGE_TRACE"
+
+
+class StageTrace:
+    """Time stamps of the stages of a node's hot path, one row per sample (ECU) or step (plant),
+    for the benchmarks: off unless ``BTMS_STAGE_TRACE=1`` (:func:`stage_trace` then returns one,
+    else None, so the nodes pay one ``is None`` test per frame).  Rows are kept in memory and
+    written at the end as ``<node>_stages.csv`` (wall seconds on the bus-timestamp clock, or
+    durations, as the node's ``columns`` say)."""
+
+    def __init__(self, columns):
+        self.columns = tuple(columns)
+        self.rows: list[tuple] = []
+
+    def add(self, *values) -> None:
+        self.rows.append(values)
+
+    def write(self, path: Path) -> None:
+        with path.open("w") as fh:
+            fh.write(",".join(self.columns) + "\n")
+            for r in self.rows:
+                fh.write(",".join(repr(v) for v in r) + "\n")
+
+
+def stage_trace(columns) -> StageTrace | None:
+    """A :class:`StageTrace` when ``BTMS_STAGE_TRACE=1``, else None (the default)."""
+    return StageTrace(columns) if os.environ.get(STAGE_TRACE_ENV) == "1" else None
 
 
 def pct_ms(values, q: float) -> float:

@@ -2,8 +2,8 @@
 
     btms ecu SCENARIO --trip-prediction CSV --out DIR
 
-:class:`EcuNode` receives the plant's frames (dbc.MessageMonitor on a python-can
-Notifier; bus timestamps), and runs the configured controller once per controller
+:class:`EcuNode` receives the plant's frames (dbc.MessageMonitor; bus timestamps) on its
+own loop's thread, and runs the configured controller once per controller
 sample, ALIGNED TO PLANT TIME, by the sampling rule of docs/contract.md: sample k belongs to
 the first accepted PLANT_STATUS with PlantTime >= k * sample_s and is taken once every other
 required message has a frame received since the previous PLANT_STATUS (whatever the frame
@@ -19,7 +19,7 @@ What is measured (all wall seconds):
   that triggered the step (on SocketCAN the kernel's receive time of that frame on
   the ECU's socket; on the virtual bus the plant's send time) to the moment the
   ECU's ``bus.send`` of the ECU_FAN_COMMAND frame returned.  It contains bus
-  delivery, the Notifier hand-over, the preview window, the controller step and the
+  delivery, the frames' receive checks, the preview window, the controller step and the
   packing.  Sent as ECU_DIAG.RoundTripTime.  (The plant records the other end: the
   plant-time delay until it first applies the command, ``actuation_delay_s``.)
 * An overrun is a controller sample that was skipped (the ECU was still busy when
@@ -38,8 +38,13 @@ commands, conservatively (``EcuApplication.degraded``: the thermostat's v_max, E
 ControllerMode FALLBACK, MeasTimeoutActive = 1, logged on entry and exit (ecu_events.csv).
 Timeouts are supervised continuously (every accepted frame and every loop pass), and
 PLANT_STATUS.FanVelocityApplied is compared with the last command (``check_applied``).  While no
-plant frames arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  The
-Notifier's receive thread is checked every cycle: if it died, the node stops with RigError.
+plant frames arrive at all, ECU_STATUS/ECU_DIAG keep going out once per sample period.  A
+receive that fails stops the node with RigError.
+
+No receive thread: the loop blocks on the bus itself and steps a sample as soon as its frame is
+checked (``_receive``).  A python-can Notifier thread handing samples to the loop through a queue
+cost a GIL and thread hand-off per sample and made the node's own sends compete with it for the
+GIL (benchmarks/bench_netns.py --stages: queue put -> loop 228 -> 38 us, send 226 -> 54 us p50).
 
 The ECU never imports plant_sim: the perfect preview comes from the trip-prediction
 CSV the orchestration layer writes (like a navigation unit), indexed by PlantTime; the bus
@@ -49,16 +54,16 @@ required messages, handed to the application with each sample's snapshot.
 from __future__ import annotations
 
 import math
-import queue
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
 
-from btms_schema import BtmsError, ConfigError
+from btms_schema import BtmsError, ConfigError, RigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, load_database
 from dbc.bus import open_bus
@@ -68,12 +73,12 @@ from dbc.node_runtime import (
     ArgumentParser,
     CsvRows,
     EventLog,
-    WatchedNotifier,
     add_rt_priority,
     install_stop_handlers,
     pct_ms,
     receive_report,
     set_realtime_priority,
+    stage_trace,
     write_json,
 )
 
@@ -86,6 +91,11 @@ MEASUREMENTS = "PLANT_MEASUREMENTS"
 BATTERY = "PLANT_BATTERY"
 _COUNT_MAX = {"MeasRejectCount": 65535, "EcuOverruns": 4095}
 _US_MAX = 16_777_215
+
+#: BTMS_STAGE_TRACE: wall times (time.time, the clock of the bus stamps) along one sample's path,
+#: from the kernel's receive stamp of its frame to the command's send returning (ecu_stages.csv)
+TRACE_COLUMNS = ("k", "stamp", "callback", "checked", "put", "wait", "got", "assembled", "stepped", "packed",
+                 "sent", "turnaround")
 
 CSV_COLUMNS = (
     "step", "plant_time_s", "meas_valid", "module_temp_c", "inlet_temp_c", "current_a", "soc",
@@ -173,6 +183,7 @@ class _Trigger:
     at_s: float = 0.0                   # bus time the sample completed (freshness is judged here)
     states: dict = field(default_factory=dict)   # message -> MessageState name at at_s
     trip: tuple = ()                    # (message, values) trip frames accepted since the previous sample
+    trace: tuple = ()                   # BTMS_STAGE_TRACE: (callback, checked, put) wall times of the frame
 
 
 class _Receiver(can.Listener):
@@ -195,10 +206,8 @@ class _Receiver(can.Listener):
         self.monitor, self.trigger_id, self.sample_s = node.monitor, trigger_id, sample_s
         self.required = tuple(n for n in required if n != TRIGGER)
         self.supervised = tuple(required)
-        # queue.Queue, not SimpleQueue: CPython's SimpleQueue.get(timeout) blocks forever when a signal
-        # handler outlasts the timeout (it retries with a negative one); the ECU's main loop waits here
-        # when SIGINT arrives, and after a plant kill no put() would ever wake it (tests/test_faults.py)
-        self.triggers: queue.Queue = queue.Queue()
+        # complete samples, oldest first; filled and emptied by the node's loop (EcuNode._receive)
+        self.triggers: deque = deque()
         self._last_k: int | None = None
         self._pending: tuple | None = None          # (k, stamp, plant_time, values, since_s)
         self._prev_status_s = -math.inf
@@ -208,6 +217,8 @@ class _Receiver(can.Listener):
         self._last_accept: dict[str, float | None] = {n: None for n in required}
         self.trip_messages = frozenset(node.app.trip_messages)
         self._trip: list[tuple[str, dict]] = []     # trip frames for the next sample, in arrival order
+        self.tracing = node.trace is not None
+        self._t_frame = ()                          # (callback, checked) wall times of the frame in hand
 
     # -- continuous timeout supervision (3-cycle rule)
     def _timeout_begin(self, name: str, since_s: float, how: str) -> None:
@@ -244,7 +255,12 @@ class _Receiver(can.Listener):
 
     # -- frames
     def on_message_received(self, msg: can.Message) -> None:
-        res = self.monitor.check_message(msg)
+        if self.tracing:
+            t_cb = time.time()
+            res = self.monitor.check_message(msg)
+            self._t_frame = (t_cb, time.time())
+        else:
+            res = self.monitor.check_message(msg)
         if res.values is None:
             return
         with self._lock:
@@ -285,7 +301,8 @@ class _Receiver(can.Listener):
         inputs[TRIGGER] = (values, stamp)
         states = {name: mon.state(name, at_s).value for name in self.required}
         trip, self._trip = tuple(self._trip), []
-        self.triggers.put(_Trigger(k, stamp, plant_time_s, inputs, at_s, states, trip))
+        trace = (*self._t_frame, time.time()) if self.tracing else ()
+        self.triggers.append(_Trigger(k, stamp, plant_time_s, inputs, at_s, states, trip, trace))
 
 
 class EcuNode:
@@ -319,6 +336,8 @@ class EcuNode:
         self._degraded_reason = ""
         self.fan_tolerance_mps = fan_tolerance_mps
         self.signer = signer                     # dbc.secoc.SecOcSigner: the MAC frame after each command
+        self.trace = stage_trace(TRACE_COLUMNS)  # None unless BTMS_STAGE_TRACE=1 (benchmarks)
+        self._t_packed = math.nan
         self._receiver = _Receiver(self, self.db.get_message_by_name(TRIGGER).frame_id, self.sample_s,
                                    self.required)
         self.keep_rows = keep_rows
@@ -335,7 +354,10 @@ class EcuNode:
     def _send(self, name: str, *, sample_index: int | None = None, **signals) -> bool:
         frame = self.packer.pack(name, **signals)
         try:
-            self.bus.send(frame.to_message())
+            msg = frame.to_message()
+            if self.trace is not None:
+                self._t_packed = time.time()
+            self.bus.send(msg)
             if self.signer is not None and sample_index is not None:
                 self.bus.send(self.signer.authenticate(frame, sample_index).to_message())
         except can.CanError:
@@ -402,21 +424,19 @@ class EcuNode:
     def run(self, stop_event: threading.Event | None = None) -> EcuStats:
         stop = stop_event or threading.Event()
         if self.rt_priority:
-            set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
-        notifier = WatchedNotifier(self.bus, [self._receiver], timeout=0.05)
+            set_realtime_priority(self.rt_priority)
         writer = CsvRows(self.out_dir / "ecu.csv", CSV_COLUMNS) if self.out_dir else None
         self._t0 = self.clock()
         try:
-            self._loop(stop, writer, notifier)
+            self._loop(stop, writer)
         finally:
-            notifier.stop()
             if writer:
                 writer.close()
             self._finish()
             self.events.close()
         return self.stats
 
-    def _loop(self, stop: threading.Event, writer, notifier: WatchedNotifier) -> None:
+    def _loop(self, stop: threading.Event, writer) -> None:
         period = self.sample_s / self.rtf          # wall seconds per controller sample
         self.app.reset()
         self._send_status(SolverStatus.INACTIVE, False, True, 0, 0.0, 0.0)
@@ -426,21 +446,16 @@ class EcuNode:
         next_k = None
         triggers = self._receiver.triggers
         while not stop.is_set():
-            notifier.check()
             self._receiver.poll(self.clock())
             self._drain()
-            try:
-                trig = triggers.get(timeout=min(period, 0.01))
-            except queue.Empty:
-                trig = None
-            while True:                  # a whole sample late: act on the newest sample only
-                try:
-                    newer = triggers.get_nowait()
-                except queue.Empty:
-                    break
+            t_wait = time.time() if self.trace is not None else 0.0
+            trig = self._receive(min(period, 0.01))
+            if self.trace is not None:
+                self._t_wait, self._t_got = t_wait, time.time()
+            while triggers:              # a whole sample late: act on the newest sample only
                 if trig is not None:
                     self.app.receive_trip(trig.trip)     # a skipped sample's trip frames still count
-                trig = newer
+                trig = triggers.popleft()
             if trig is None:
                 now = self.clock()
                 if now - self._last_status_wall >= period and not self.monitor.is_valid(TRIGGER, now):
@@ -452,6 +467,36 @@ class EcuNode:
                 self.stats.overruns += trig.k - next_k          # samples the ECU was too busy for
             next_k = trig.k + 1
             self._step(trig, writer)
+
+    #: frames read after a complete sample before it is stepped (what already waits on the socket)
+    DRAIN_MAX = 256
+
+    def _receive(self, timeout_s: float) -> _Trigger | None:
+        """Receive frames on this thread, for up to ``timeout_s`` wall seconds or until a sample
+        is complete; then read the frames already queued behind it (so a late ECU still acts on
+        the newest sample, as below).  None: no sample completed."""
+        triggers, on_frame, recv = self._receiver.triggers, self._receiver.on_message_received, self.bus.recv
+        try:
+            if not triggers:
+                end = time.monotonic() + timeout_s
+                while True:
+                    left = end - time.monotonic()
+                    msg = recv(left if left > 0.0 else 0.0)
+                    if msg is None:
+                        return None
+                    on_frame(msg)
+                    if triggers:
+                        break
+                    if left <= 0.0:         # a stream of frames completing no sample: housekeeping first
+                        return None
+            for _ in range(self.DRAIN_MAX):
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                on_frame(msg)
+        except can.CanError as exc:
+            raise RigError(f"the CAN receive failed: {type(exc).__name__}: {exc}") from exc
+        return triggers.popleft()
 
     def _missing(self, trig: _Trigger) -> str:
         """Why the sample cannot run the controller ('' = every required message had a valid
@@ -490,6 +535,7 @@ class EcuNode:
         self._set_degraded(reason, trig)
         self.app.receive_trip(trig.trip)     # the horizon also learns in a degraded sample
         row = dict(step=k, plant_time_s=plant_time_s, meas_valid=valid)
+        t_asm = time.time() if self.trace is not None else 0.0
         if valid:
             m = trig.inputs[MEASUREMENTS][0]
             b = trig.inputs[BATTERY][0] if BATTERY in trig.inputs else None
@@ -510,10 +556,14 @@ class EcuNode:
             st.degraded_steps += 1
             st.degraded_reasons[reason] = st.degraded_reasons.get(reason, 0) + 1
             out = self.app.degraded(plant_time_s, reason)
+        t_app = time.time() if self.trace is not None else 0.0
         sent = self._send("ECU_FAN_COMMAND", sample_index=k, FanVelocityCmd=out.fan_velocity_mps,
                           TemperingPowerCmd=out.tempering_power_w, ControllerMode=out.mode, ControlStep=k % 65536)
         t_sent = self.clock()
         round_trip = t_sent - stamp
+        if self.trace is not None and trig.trace:
+            self.trace.add(k, stamp, *trig.trace, self._t_wait, self._t_got, t_asm, t_app, self._t_packed, t_sent,
+                           out.turnaround_s)
         if sent:
             st.commands_sent += 1
             self._last_cmd = (k, out.fan_velocity_mps, t_sent)
@@ -552,6 +602,8 @@ class EcuNode:
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "ecu_summary.json", st.__dict__)
+            if self.trace is not None:
+                self.trace.write(self.out_dir / "ecu_stages.csv")
 
 
 # ---------------------------------------------------------------------------- main

@@ -9,8 +9,10 @@ and sends its frames at their DBC cycle times in plant time.  Per step it record
 wake-up lateness (jitter) and whether the step's work finished after the next
 deadline (an overrun); the plant never skips a step, an overrun is caught up later.
 
-Command supervision (dbc.MessageMonitor, frames checked on the Notifier thread):
-a command with a bad CRC, a counter that skips or stalls, or an out-of-range value
+Command supervision (dbc.MessageMonitor; the loop itself reads the frames that arrived since
+the previous step at each step's start -- no receive thread, so the ECU's sends wake nothing
+in the plant that would preempt its step; every frame keeps its bus receive time stamp, which is
+all the supervision uses): a command with a bad CRC, a counter that skips or stalls, or an out-of-range value
 is rejected and counted and never changes the applied fan.  Before the first valid
 command and whenever the last one is ``command_timeout_cycles`` (3) command cycles
 old, the plant applies the safe command -- full cooling, ``PlantConfig.safe_fan_mps``
@@ -41,7 +43,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from btms_schema import BtmsError, ConfigError
+from btms_schema import BtmsError, ConfigError, RigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
 from dbc.bus import open_bus
@@ -51,12 +53,12 @@ from dbc.node_runtime import (
     ArgumentParser,
     CsvRows,
     EventLog,
-    WatchedNotifier,
     add_rt_priority,
     install_stop_handlers,
     pct_ms,
     receive_report,
     set_realtime_priority,
+    stage_trace,
     write_json,
 )
 
@@ -73,6 +75,11 @@ ROW_MESSAGE = "PLANT_MEASUREMENTS"          # one CSV row per cycle of this fram
 _COUNT_MAX = 65535
 #: exit status of a plant run that never applied one command of the ECU (safe fan throughout)
 EXIT_NO_COMMAND = 3
+
+#: BTMS_STAGE_TRACE: one row per step (plant_stages.csv): its deadline and the wall times (the bus
+#: clock) it woke, chose the command, sent its frames and finished the physics; pack_s is the time
+#: spent packing the step's frames (inside the sends), frames how many it sent
+TRACE_COLUMNS = ("k", "deadline", "woke", "chosen", "sent", "recorded", "stepped", "pack_s", "frames")
 
 CSV_COLUMNS = (
     "time_s", "module_temp_c", "inlet_temp_c", "current_a", "soc", "fan_velocity_mps",
@@ -166,6 +173,8 @@ class PlantNode:
         self._t0 = clock()
         self._ranges = {}
         self._trip_setup()
+        self.trace = stage_trace(TRACE_COLUMNS)      # None unless BTMS_STAGE_TRACE=1 (benchmarks)
+        self._pack_s = 0.0
 
     # -- safe command
     def safe_command(self) -> tuple[float, float]:
@@ -212,9 +221,14 @@ class PlantNode:
         raise AssertionError(name)
 
     def _send(self, name: str, signals: dict) -> None:
-        frame = self.packer.pack(name, **signals)
+        if self.trace is not None:
+            t = self.clock()
+            msg = self.packer.pack(name, **signals).to_message()
+            self._pack_s += self.clock() - t
+        else:
+            msg = self.packer.pack(name, **signals).to_message()
         try:
-            self.bus.send(frame.to_message())
+            self.bus.send(msg)
         except can.CanError:
             self.stats.send_errors += 1        # e.g. ENOBUFS on a full SocketCAN queue
             return
@@ -224,14 +238,13 @@ class PlantNode:
     def run(self, stop_event: threading.Event | None = None) -> PlantStats:
         stop = stop_event or threading.Event()
         if self.rt_priority:
-            set_realtime_priority(self.rt_priority)  # before the Notifier thread: it inherits it
-        listener = self.monitor if self.verifier is None else _Authenticated(self)
-        notifier = self._notifier = WatchedNotifier(self.bus, [listener], timeout=0.05)
+            set_realtime_priority(self.rt_priority)
+        # no receive thread: the loop reads its frames at each step (_receive)
+        self._listener = self.monitor if self.verifier is None else _Authenticated(self)
         writer = CsvRows(self.out_dir / "plant.csv", CSV_COLUMNS) if self.out_dir else None
         try:
             self._loop(stop, writer)
         finally:
-            notifier.stop()
             if writer:
                 writer.close()
             self._finish()
@@ -239,7 +252,7 @@ class PlantNode:
         return self.stats
 
     def _loop(self, stop: threading.Event, writer) -> None:
-        plant, st, clock = self.plant, self.stats, self.clock
+        plant, st, clock, trace = self.plant, self.stats, self.clock, self.trace
         wall_step = self.step_s / self.rtf
         lateness = self._lateness = np.full(self.n_steps + 1, np.nan)
         delays = self._delays = []
@@ -253,8 +266,6 @@ class PlantNode:
         for k in range(self.n_steps + 1):
             if stop.is_set():
                 return
-            if k % 100 == 0:
-                self._notifier.check()
             if k % 10 == 0:
                 self._drain_events()
             deadline = t0 + k * wall_step
@@ -264,6 +275,7 @@ class PlantNode:
                 now = clock()
             late = max(now - deadline, 0.0)
             lateness[k] = late
+            self._receive()
             row_late, diag_late = max(row_late, late), max(diag_late, late)
             t_us = k * step_us
             t_s = t_us / 1e6
@@ -291,6 +303,8 @@ class PlantNode:
                         st.first_command_time_s = t_s
                     last_step = cmd_step
             meas = plant.measurement()
+            if trace is not None:
+                t_chosen, self._pack_s, n_frames = clock(), 0.0, 0
             if k == self.n_steps:                 # end of the cycle: record, send nothing more
                 if writer or self.keep_rows:
                     self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
@@ -305,13 +319,41 @@ class PlantNode:
                         diag = (self.monitor.reject_total(COMMAND), st.overruns, diag_late * 1e3)
                         diag_late = 0.0
                     self._send(name, self._frame(name, t_s, meas, applied, flags, diag))
+                    if trace is not None:
+                        n_frames += 1
+            if trace is not None:
+                t_sent = clock()
             if t_us % row_cycle == 0:
                 self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
                 row_late = 0.0
+            if trace is not None:
+                t_rec = clock()
 
             plant.step(self.step_s, fan_velocity_mps=applied[0], tempering_power_w=applied[1])
-            if clock() > deadline + wall_step:
+            done = clock()
+            if done > deadline + wall_step:
                 st.overruns += 1
+            if trace is not None:
+                trace.add(k, deadline, now, t_chosen, t_sent, t_rec, done, self._pack_s, n_frames)
+
+    #: frames read per step at most (a flood cannot stall the loop; the rest waits for the next step)
+    RECEIVE_MAX = 64
+
+    def _receive(self) -> None:
+        """The frames that arrived since the previous step, read on this thread at the step's
+        start: the ECU's sends wake no receive thread of the plant (they would preempt its step),
+        and every frame still carries its bus receive time stamp, which is all the command's
+        supervision uses.  Before ``_step_clock`` moves on, so a frame is judged against the step
+        that was current when it arrived (SecOC freshness)."""
+        on_frame, recv = self._listener.on_message_received, self.bus.recv
+        try:
+            for _ in range(self.RECEIVE_MAX):
+                msg = recv(0.0)
+                if msg is None:
+                    return
+                on_frame(msg)
+        except can.CanError as exc:
+            raise RigError(f"the CAN receive failed: {type(exc).__name__}: {exc}") from exc
 
     def _row(self, writer, t_s, meas, applied, values, cmd_step, mode, timed_out, late_s, delay, now):
         row = dict(time_s=t_s, module_temp_c=meas.module_temp_c, inlet_temp_c=meas.inlet_temp_c,
@@ -380,6 +422,8 @@ class PlantNode:
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "plant_summary.json", st.__dict__)
+            if self.trace is not None:
+                self.trace.write(self.out_dir / "plant_stages.csv")
 
 
 class _Authenticated(can.Listener):
