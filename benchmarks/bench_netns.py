@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The udp_multicast rig in a private network namespace against a bare python-can ping-pong.
 
-    .venv/bin/python benchmarks/bench_netns.py --json benchmarks/netns_results.json   # whole UDDS (~3 min)
+    .venv/bin/python benchmarks/bench_netns.py --stages --json benchmarks/netns_results.json   # whole UDDS (~3 min)
     .venv/bin/python benchmarks/bench_netns.py --quick                               # 30 s of UDDS, ~20 s
 
 Everything runs inside one private network namespace (btms_hil.netns: only ``lo``), the way
@@ -23,6 +23,11 @@ Everything runs inside one private network namespace (btms_hil.netns: only ``lo`
    round trip p50 (issue 11's target: within 3x) and of the bare echo's receive-to-send p50
    (the same span without the rig); the application's share (step wall minus turnaround) is
    split off.
+
+``--stages`` adds where the time goes: the nodes' BTMS_STAGE_TRACE records of each sample's path
+through the ECU (kernel receive stamp, receive check, sampling rule, loop, application, pack,
+send) and of each plant step (lateness, command, frames, CSV row, physics), p50/p99 per stage.
+The rig runs with ``btms hil --pin-cpus`` (plant and ECU on a CPU each; ``--no-pin``: without).
 
 Timings are printed with the machine load (os.getloadavg) and written as JSON for
 benchmarks/render.py (the README's netns block); nothing is asserted.
@@ -155,7 +160,7 @@ def cpu_stall_us() -> int | None:
     return int(line.rsplit("total=", 1)[1])
 
 
-def rig(duration_s: float, out: Path) -> dict:
+def rig(duration_s: float, out: Path, pin_cpus: bool = True) -> dict:
     """``btms hil --netns`` (we are inside the namespace already) on UDDS, rule-based thermostat."""
     import yaml
 
@@ -177,7 +182,8 @@ def rig(duration_s: float, out: Path) -> dict:
     stall0 = cpu_stall_us()
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(path), "--netns", "--quiet", "--out",
-                    str(out / "run")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+                    str(out / "run"), *(["--pin-cpus"] if pin_cpus else [])], cwd=ROOT, check=True,
+                   stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     stall1 = cpu_stall_us()
     run = out / "run"
@@ -187,7 +193,7 @@ def rig(duration_s: float, out: Path) -> dict:
     rt, ta, sw = ecu["round_trip_s"][ok], ecu["turnaround_s"][ok], ecu["step_wall_s"][ok]
     plant = json.loads((run / "plant_summary.json").read_text())
     h = rep["hil"]
-    return {"scenario": RIG_SCENARIO, "controller": "rule_based", "cycle": scn.cycle,
+    return {"scenario": RIG_SCENARIO, "controller": "rule_based", "cycle": scn.cycle, "pin_cpus": pin_cpus,
             "plant_time_s": plant["plant_time_s"], "realtime_factor": RIG_FACTOR, "plant_step_s": PLANT_STEP_S,
             "bus": rep["run"]["bus"], "mode": rep["run"]["mode"], "wall_s": wall, "load": load,
             "load_end": _load(), "plant_wall_s": plant["wall_s"],
@@ -202,6 +208,7 @@ def rig(duration_s: float, out: Path) -> dict:
             "outside_app_p50_s": _pct(rt - sw, 50), "cmd_rejects": h["cmd_rejects"],
             "meas_rejects": h["meas_rejects"], "max_abs_temp_diff_k": rep["comparison"]["max_abs_temp_diff_k"],
             "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log),
+            "pack_wall_s": cold_costs(),
             **({"stages": stages(run)} if (run / "ecu_stages.csv").exists() else {})}
 
 
@@ -228,18 +235,21 @@ def stages(run: Path) -> dict:
     BTMS_STAGE_TRACE files; the plant's also for its overrun steps alone."""
     e, p = _read_stages(run / "ecu_stages.csv"), _read_stages(run / "plant_stages.csv")
     out = {"ecu": {}, "plant": {}, "plant_overrun_steps": {}}
+
+    def p50_p99(d):                             # None where there is nothing to rank (strict JSON)
+        return [_pct(d, 50), _pct(d, 99)] if len(d) else None
+
     for label, b, a in ECU_STAGES:
-        d = e[b] - e[a]
-        out["ecu"][label] = [_pct(d, 50), _pct(d, 99)]
+        out["ecu"][label] = p50_p99(e[b] - e[a])
     out["ecu"]["share of samples the main thread was already waiting"] = float(np.mean(e["wait"] < e["put"]))
     out["ecu"]["samples"] = int(len(e["k"]))
     wall_step = float(np.median(np.diff(p["deadline"]))) if len(p["deadline"]) > 1 else float("nan")
     over = p["stepped"] > p["deadline"] + wall_step
     for label, b, a in PLANT_STAGES:
         d = p[b] - p[a]
-        out["plant"][label] = [_pct(d, 50), _pct(d, 99)]
-        out["plant_overrun_steps"][label] = [_pct(d[over], 50), _pct(d[over], 99)]
-    out["plant"]["of it packing"] = [_pct(p["pack_s"], 50), _pct(p["pack_s"], 99)]
+        out["plant"][label] = p50_p99(d)
+        out["plant_overrun_steps"][label] = p50_p99(d[over])
+    out["plant"]["of it packing"] = p50_p99(p["pack_s"])
     out["plant"]["steps"], out["plant"]["overrun steps"] = int(len(p["k"])), int(over.sum())
     return out
 
@@ -289,6 +299,34 @@ def frame_costs(log: Path, n: int = 2000) -> dict:
     return out
 
 
+def cold_costs(n: int = 20) -> dict:
+    """Wall time of one ECU_FAN_COMMAND pack (the ECU's per-sample work in miniature) in a loop,
+    and as the first call after sleeping 1 ms (the plant's step) and 100 ms (the ECU's sample at
+    10x): code that runs once per period runs out of cold caches, and on a shared VM that costs
+    several times its CPU time in a loop."""
+    from dbc import Packer
+
+    pk = Packer("ECU", None)
+
+    def pack():
+        pk.pack("ECU_FAN_COMMAND", FanVelocityCmd=12.0, TemperingPowerCmd=0.0, ControllerMode=1,
+                ControlStep=7).to_message()
+
+    out = {}
+    for label, gap_s in (("in a loop", 0.0), ("after 1 ms asleep", 0.001), ("after 100 ms asleep", 0.1)):
+        ts = []
+        for _ in range(n):
+            if gap_s:
+                time.sleep(gap_s)
+            else:
+                pack()
+            t0 = time.perf_counter()
+            pack()
+            ts.append(time.perf_counter() - t0)
+        out[label] = float(np.median(ts))
+    return out
+
+
 def host() -> dict:
     import can
 
@@ -301,13 +339,13 @@ def host() -> dict:
                 python_can=can.__version__, kernel=platform.release(), commit=commit)
 
 
-def measure(quick: bool, rig_only_s: float = 0.0) -> dict:
+def measure(quick: bool, rig_only_s: float = 0.0, pin_cpus: bool = True) -> dict:
     from btms_hil.netns import run_group
 
     if rig_only_s:
         data = {"quick": True, "load_start": _load(), "host": host()}
         with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
-            data["rig"] = rig(rig_only_s, Path(tmp))
+            data["rig"] = rig(rig_only_s, Path(tmp), pin_cpus)
         data["load_end"] = _load()
         return data
     group, port = run_group(f"bench-netns-{os.getpid()}")
@@ -318,7 +356,7 @@ def measure(quick: bool, rig_only_s: float = 0.0) -> dict:
             "ping_pong": [ping_pong(n, mode, group, port) for mode in ("direct", "notifier")]
             + [ping_pong(n, "notifier", group, port, burst=BURST)]}
     with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
-        data["rig"] = rig(30.0 if quick else 0.0, Path(tmp))
+        data["rig"] = rig(30.0 if quick else 0.0, Path(tmp), pin_cpus)
     data["load_end"] = _load()
     bare = data["ping_pong"][0]
     r = data["rig"]
@@ -338,10 +376,11 @@ def report(d: dict) -> list[str]:
     r = d["rig"]
     for node, st in r.get("stages", {}).items():
         out.append(f"  stages {node} (p50 / p99):")
-        out += [f"    {k:52s} " + (f"{us(v[0]):>8s} / {us(v[1]):>8s}" if isinstance(v, list) else f"{v:g}")
-                for k, v in st.items()]
+        out += [f"    {k:52s} " + (f"{us(v[0]):>8s} / {us(v[1]):>8s}" if isinstance(v, list) else
+                                   "-" if v is None else f"{v:g}") for k, v in st.items()]
     out += [f"rig: {r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle']}), {r['plant_step_s'] * 1e3:g} ms "
-            f"plant step at {r['realtime_factor']:g}x ({r['achieved_factor']:.2f}x achieved, finished "
+            f"plant step at {r['realtime_factor']:g}x{' (--pin-cpus)' if r.get('pin_cpus') else ''} "
+            f"({r['achieved_factor']:.2f}x achieved, finished "
             f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
             f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI)",
             f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps, lateness p99 "
@@ -351,7 +390,8 @@ def report(d: dict) -> list[str]:
             f"{us(r['overhead_p50_s'])} (p99 {us(r['overhead_p99_s'])})",
             f"  of it: application around the controller p50 {us(r['app_overhead_p50_s'])}, receive + hand-off + "
             f"send p50 {us(r['outside_app_p50_s'])}",
-            "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items())]
+            "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items()),
+            "  one pack (wall, median): " + ", ".join(f"{k} {us(v)}" for k, v in r.get("pack_wall_s", {}).items())]
     if "overhead_over_ping_pong_p50" in d:
         out.append(f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target "
                    f"<= 3x); / bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x")
@@ -367,6 +407,7 @@ def main(argv=None) -> int:
                          "BTMS_STAGE_TRACE records) and print their p50/p99")
     ap.add_argument("--rig-only", type=float, default=0.0, metavar="S",
                     help="only the rig, on S seconds of UDDS (no ping-pong; for the stage timings)")
+    ap.add_argument("--no-pin", action="store_true", help="the rig without btms hil --pin-cpus")
     args = ap.parse_args(argv)
     from btms_hil import netns
     from dbc.node_runtime import STAGE_TRACE_ENV
@@ -381,7 +422,8 @@ def main(argv=None) -> int:
             return 2
         return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
                                                  *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
-    data = measure(args.quick, args.rig_only)
+    data = measure(args.quick, args.rig_only, not args.no_pin)
+    data["command"] = " ".join(["benchmarks/bench_netns.py", *(sys.argv[1:] if argv is None else argv)])
     print("\n".join(report(data)))
     if args.json:
         args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")

@@ -315,15 +315,34 @@ def block_netns(n) -> str:
             f"average {_load(n['load_start'])} at the start and {_load(n['load_end'])} at the end): "
             f"{r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle'].upper()}, the rule-based thermostat, so "
             f"the solver turnaround is {_us(r['turnaround_p50_s'])} p50) with the {r['plant_step_s'] * 1e3:g} ms "
-            f"plant step at {r['realtime_factor']:g}× real time ({r['achieved_factor']:.2f}× achieved): "
+            f"plant step at {r['realtime_factor']:g}× real time ({r['achieved_factor']:.2f}× achieved"
+            f"{', `btms hil --pin-cpus`: plant and ECU on a CPU each' if r.get('pin_cpus') else ''}): "
             f"{r['plant_overruns']} of {r['plant_steps']} plant steps overran (target 0); the ECU's round trip "
             f"(receive stamp of PLANT_STATUS to ECU_FAN_COMMAND sent) was {_us(r['round_trip_p50_s'])} p50, the "
             f"rig's own overhead (round trip minus turnaround, per sample) {_us(r['overhead_p50_s'])} p50 = "
             f"{n['overhead_over_ping_pong_p50']:.1f}× the bare python-can ping-pong round trip between two "
             f"processes on the same bus ({_us(bare['rtt_p50_s'])} p50; target within 3×).")
+    st = r.get("stages")
+    if st:
+        e, p = st["ecu"], st["plant"]
+        stage = lambda d, k: _us(d[k][0]) if d.get(k) else "-"     # noqa: E731
+        text += (f" Per stage (`--stages`, p50): the ECU's receive of the sample's burst up to its "
+                 f"PLANT_STATUS {stage(e, 'kernel stamp -> rx callback')}, its E2E check "
+                 f"{stage(e, 'E2E check + decode')}, sampling rule and hand-over to the step "
+                 f"{stage(e, 'sampling rule -> queue put')} + {stage(e, 'queue put -> main thread got')}, "
+                 f"application {stage(e, 'application step')}, pack {stage(e, 'pack')}, send "
+                 f"{stage(e, 'bus.send')}; the plant's steps that overran ({p['overrun steps']}) spent "
+                 f"{stage(st['plant_overrun_steps'], 'frames (pack + send)')} sending the period's frames and "
+                 f"woke {stage(st['plant_overrun_steps'], 'wake-up lateness')} late (all steps: "
+                 f"{stage(p, 'wake-up lateness')}).")
+    cold = r.get("pack_wall_s")
+    if cold:
+        text += (" Code that runs once per period runs out of cold caches here: one ECU_FAN_COMMAND pack "
+                 "takes " + ", ".join(f"{_us(v)} {k}" for k, v in cold.items()) + " (wall, median).")
     if burst:
         text += (f" Where it goes, measured in the same run: handing each frame from a python-can Notifier "
-                 f"thread to the main thread through a queue (the ECU node's structure) makes the bare round "
+                 f"thread to the main thread through a queue (how the ECU node received before it read the "
+                 f"bus on its own loop) makes the bare round "
                  f"trip {_us(notif['rtt_p50_s'])}; with the rig's traffic around it (five frames before each "
                  f"trigger, a third process recording) {_us(burst['rtt_p50_s'])}; the application around the "
                  f"controller takes {_us(r['app_overhead_p50_s'])} p50, and the CPU time of the per-frame work "

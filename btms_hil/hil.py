@@ -47,7 +47,7 @@ import numpy as np
 from btms_schema import BtmsError, ConfigError, RigError
 from dbc import check_log
 from dbc.bus import open_bus
-from dbc.node_runtime import EXIT_USAGE, ArgumentParser, PollingReader, add_rt_priority, write_json
+from dbc.node_runtime import EXIT_USAGE, ArgumentParser, PollingReader, add_rt_priority, node_cpus, write_json
 
 from .mil import MilResult, run_mil
 from .progress import Progress
@@ -328,7 +328,7 @@ def node_scenario_file(scn: Scenario, out: Path) -> str:
 
 
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
-                  rt_priority: int = 0) -> dict:
+                  rt_priority: int = 0, pin_cpus: bool = False) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable).  With
     ``faults:`` the ECU is on the next channel (vcan0 -> vcan1, ``faults.ecu_channel``), the
     fault gateway runs in this process between the two, and a ``restart`` fault kills a node
@@ -354,6 +354,10 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]
+    cpus = node_cpus() if pin_cpus else None
+    if cpus:
+        plant_cmd += ["--cpu", str(cpus[0])]
+        ecu_cmd += ["--cpu", str(cpus[1])]
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: (out / f"{n}.log").open("w") for n in ("ecu", "plant")}
     (out / "ecu.ready").unlink(missing_ok=True)
@@ -450,7 +454,8 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
         if rcs[name] not in (0, None) and not any(d["node"] == name and "started_s" not in d for d in done):
             raise NodeFailed(name, rcs[name], _log_tail(out, name, rcs[name]))
     run = {"mode": "processes", "bus": f"{scn.rig.interface}:{scn.rig.channel}",
-           "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)]}
+           "commands": [shlex.join(c) for c in (ecu_cmd, plant_cmd)],
+           "cpus": {"plant": cpus[0], "ecu": cpus[1]} if cpus else None}
     if gateway:
         run["faults"] = {"ecu_bus": f"{ecu_rig.interface}:{ecu_rig.channel}", "injected": dict(gateway.counts),
                          "forwarded": dict(gateway.forwarded), "send_errors": gateway.send_errors,
@@ -742,12 +747,14 @@ class HilResult:
 
 
 def record_hil(scn: Scenario, out: Path, *, in_process: bool = False, progress: bool = True,
-               rt_priority: int = 0) -> dict:
+               rt_priority: int = 0, pin_cpus: bool = False) -> dict:
     """Steps 2-4: the trip prediction, the two nodes and the bus log in ``out``."""
     trip_csv = trip_prediction(scn, out)
     load0 = os.getloadavg()[0]
-    run = (run_in_process if in_process else run_processes)(scn, out, trip_csv, progress=progress,
-                                                            rt_priority=rt_priority)
+    if in_process:
+        run = run_in_process(scn, out, trip_csv, progress=progress, rt_priority=rt_priority)
+    else:
+        run = run_processes(scn, out, trip_csv, progress=progress, rt_priority=rt_priority, pin_cpus=pin_cpus)
     run["rt_priority"] = (f"SCHED_FIFO {rt_priority} (plant), {_ecu_priority(rt_priority)} (ECU)" if rt_priority
                           else "normal (SCHED_OTHER)")
     run["host_load"] = f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)"
@@ -763,10 +770,11 @@ def report_hil(scn: Scenario, out: Path, *, progress: bool = True) -> dict:
 
 
 def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True,
-            rt_priority: int = 0, force: bool = False) -> HilResult:
+            rt_priority: int = 0, force: bool = False, pin_cpus: bool = False) -> HilResult:
     """The whole HIL experiment for one scenario in a run folder; returns the report's numbers."""
     with RunFolder(Path(out), force=force) as folder:
-        record_hil(scn, folder.path, in_process=in_process, progress=progress, rt_priority=rt_priority)
+        record_hil(scn, folder.path, in_process=in_process, progress=progress, rt_priority=rt_priority,
+                   pin_cpus=pin_cpus)
         report = report_hil(scn, folder.path, progress=progress)
     return HilResult(folder.path, report)
 
@@ -785,6 +793,10 @@ def main(argv=None, prog: str = "btms hil") -> int:
     ap.add_argument("--bus-log", metavar="NAME", help="bus recording in the run folder, format by suffix: .log "
                                                       "(candump), .asc, .blf, .trc, .mf4 (default rig.bus_log)")
     add_rt_priority(ap, "the plant loop (the ECU at N-1)")
+    ap.add_argument("--pin-cpus", action="store_true",
+                    help="two processes: pin the plant and the ECU to a CPU each (the last two this launcher may "
+                         "use); unpinned, the kernel wakes the ECU for the plant's frames on the plant's CPU, "
+                         "where it waits out the plant's step (benchmarks/bench_netns.py --stages)")
     phase = ap.add_mutually_exclusive_group()
     phase.add_argument("--prepare", action="store_true",
                        help="validate, check the bus and write trip_prediction.csv (split machines: btms ecu "
@@ -800,6 +812,10 @@ def main(argv=None, prog: str = "btms hil") -> int:
         scn = load_scenario(args.scenario)
         if args.bus_log:
             scn = scn.replace(rig=dict(scn.mapping()["rig"], bus_log=args.bus_log))
+        if args.pin_cpus:
+            if args.in_process:
+                raise ConfigError("--pin-cpus: pins two OS processes (allowed: without --in-process)")
+            node_cpus()                              # fewer than two CPUs: say so now
         if args.netns:
             if args.in_process:
                 raise ConfigError("--netns: runs two OS processes (allowed: --netns or --in-process, not both)")
@@ -825,10 +841,10 @@ def main(argv=None, prog: str = "btms hil") -> int:
         elif args.no_report:
             with RunFolder(out, force=args.force, keep_marker=True) as folder:
                 record_hil(scn, folder.path, in_process=args.in_process, progress=not args.quiet,
-                           rt_priority=args.rt_priority)
+                           rt_priority=args.rt_priority, pin_cpus=args.pin_cpus)
         else:
             run_hil(scn, out, in_process=args.in_process, progress=not args.quiet, rt_priority=args.rt_priority,
-                    force=args.force)
+                    force=args.force, pin_cpus=args.pin_cpus)
         print(f"wrote {out}/" + ("" if args.no_report else "report.md"))
         return 0
     except NodeFailed as exc:

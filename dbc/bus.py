@@ -216,9 +216,10 @@ def rx_stats(bus: can.BusABC) -> RxStats:
     queue and drops nothing."""
     bus = getattr(bus, "wrapped", bus)          # a dbc.buslog.LoggedBus: the bus it logs
     udp = _udp_socket(bus)
-    if udp is not None:                         # udp_multicast: the BPF pre-filter, the socket's own drops
+    if udp is not None:        # udp_multicast: the BPF pre-filter and the buffer; no drop count, because
+        # a UDP socket's sk_drops also counts every datagram its filter rejected
         return RxStats(type(bus).__name__, bool(getattr(bus, "_btms_kernel_filter", False)),
-                       udp.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF), socket_drops(udp))
+                       udp.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF), None)
     sock = _raw_socket(bus)
     # python-can marks a socketcan bus _is_filtered even for "no filters" (it installs a
     # match-all filter then): the kernel filters only when filters were given

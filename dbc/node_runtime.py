@@ -86,6 +86,43 @@ class PollingReader:
         self._thread.join(timeout)
 
 
+def cpu_arg(text: str) -> int:
+    """``--cpu N``: a CPU number this process may run on."""
+    allowed = sorted(os.sched_getaffinity(0))
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:20]!r} is not an integer (allowed: {allowed})") from None
+    if value not in allowed:
+        raise argparse.ArgumentTypeError(f"CPU {value} is not one this process may use (allowed: {allowed})")
+    return value
+
+
+def add_cpu(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--cpu", type=cpu_arg, metavar="N",
+                    help="pin the node to CPU N (sched_setaffinity; btms hil --pin-cpus gives the plant and the "
+                         "ECU one each)")
+
+
+def pin_to_cpu(cpu: int | None) -> None:
+    """Run this process on ``cpu`` only (None: wherever the kernel puts it)."""
+    if cpu is None:
+        return
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:
+        raise ConfigError(f"--cpu {cpu}: {exc} (allowed: {sorted(os.sched_getaffinity(0))})") from None
+
+
+def node_cpus() -> tuple[int, int]:
+    """(plant, ECU) CPUs of ``--pin-cpus``: the last two this process may use."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        raise ConfigError(f"--pin-cpus: needs two CPUs, this process may use {allowed} (allowed: without "
+                          f"--pin-cpus)")
+    return allowed[-1], allowed[-2]
+
+
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT/SIGTERM end the loop cleanly (logs flushed, exit 0)."""
     def handler(signum, _frame):

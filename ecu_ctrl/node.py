@@ -73,9 +73,11 @@ from dbc.node_runtime import (
     ArgumentParser,
     CsvRows,
     EventLog,
+    add_cpu,
     add_rt_priority,
     install_stop_handlers,
     pct_ms,
+    pin_to_cpu,
     receive_report,
     set_realtime_priority,
     stage_trace,
@@ -614,6 +616,7 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     ap.add_argument("--trip-prediction", metavar="CSV",
                     help="trip prediction (time_s,current_a[,traction_power_w]) for a perfect preview")
     add_rt_priority(ap)
+    add_cpu(ap)
     ap.add_argument("--secoc-key", metavar="FILE", help="authenticate every command (dbc.secoc) with this key "
                                                         "file (mode 0600; overrides rig.secoc_key)")
     ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
@@ -629,6 +632,7 @@ def main(argv=None, prog: str = "btms ecu") -> int:
     install_stop_handlers(stop)
     try:
         log = args.bus_log and check_bus_log_path(args.bus_log, "--bus-log")   # bad suffix: exit 2 first
+        pin_to_cpu(args.cpu)
         scn = load_scenario_file(args.scenario)
         if args.channel:
             from dataclasses import replace

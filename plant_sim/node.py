@@ -22,7 +22,8 @@ in PLANT_STATUS (SafeFanActive, CmdTimeoutActive).
 Step k at plant time t_k = k * step_s: wait for its deadline; choose the command;
 send the frames due at t_k (they carry the state at t_k and the actuator applied over
 [t_k, t_k + step)); record a CSV row every PLANT_MEASUREMENTS cycle; integrate one
-step.  At the end of the cycle (or duration_s) it records the final state and sends
+step; then (outside the overrun check, in the step's slack) write that row and log the E2E
+events.  At the end of the cycle (or duration_s) it records the final state and sends
 nothing more.  Frame order within a period: MEASUREMENTS, BATTERY, trip frames, DIAG,
 then STATUS last, so an ECU that triggers on PLANT_STATUS already has the period's
 measurements.
@@ -53,9 +54,11 @@ from dbc.node_runtime import (
     ArgumentParser,
     CsvRows,
     EventLog,
+    add_cpu,
     add_rt_priority,
     install_stop_handlers,
     pct_ms,
+    pin_to_cpu,
     receive_report,
     set_realtime_priority,
     stage_trace,
@@ -266,8 +269,6 @@ class PlantNode:
         for k in range(self.n_steps + 1):
             if stop.is_set():
                 return
-            if k % 10 == 0:
-                self._drain_events()
             deadline = t0 + k * wall_step
             now = clock()
             if now < deadline:
@@ -323,8 +324,9 @@ class PlantNode:
                         n_frames += 1
             if trace is not None:
                 t_sent = clock()
+            row = None
             if t_us % row_cycle == 0:
-                self._row(writer, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
+                row = self._row(None, t_s, meas, applied, values, cmd_step, mode, timed_out, row_late, delay, now)
                 row_late = 0.0
             if trace is not None:
                 t_rec = clock()
@@ -335,6 +337,13 @@ class PlantNode:
                 st.overruns += 1
             if trace is not None:
                 trace.add(k, deadline, now, t_chosen, t_sent, t_rec, done, self._pack_s, n_frames)
+            # bookkeeping after the step's real-time work, in its slack before the next deadline (a
+            # spill-over shows as the next step's lateness): the CSV row's write (~0.1 ms, once per
+            # frame period, i.e. in the steps that also send the frames) and the E2E event log
+            if row is not None and writer:
+                writer.write(row)
+            if k % 10 == 0:
+                self._drain_events()
 
     #: frames read per step at most (a flood cannot stall the loop; the rest waits for the next step)
     RECEIVE_MAX = 64
@@ -368,6 +377,7 @@ class PlantNode:
             self.rows.append(row)
         if writer:
             writer.write(row)
+        return row
 
     def _command(self, now: float) -> dict | None:
         """The command to apply: the latest valid one; with the SecOC profile the latest
@@ -471,6 +481,7 @@ def main(argv=None, prog: str = "btms plant") -> int:
     ap.add_argument("scenario", help="scenario YAML file")
     ap.add_argument("--out", required=True, help="folder for plant.csv and plant_summary.json")
     add_rt_priority(ap)
+    add_cpu(ap)
     ap.add_argument("--secoc-key", metavar="FILE", help="apply only commands authenticated (dbc.secoc) with this "
                                                         "key file (mode 0600; overrides rig.secoc_key)")
     ap.add_argument("--channel", help="bus channel instead of the scenario's rig.channel (the fault gateway's "
@@ -484,6 +495,7 @@ def main(argv=None, prog: str = "btms plant") -> int:
     install_stop_handlers(stop)
     try:
         log = args.bus_log and check_bus_log_path(args.bus_log, "--bus-log")   # bad suffix: exit 2 first
+        pin_to_cpu(args.cpu)
         scn = load_scenario_file(args.scenario)
         if args.channel:
             from dataclasses import replace

@@ -125,3 +125,60 @@ def test_hil_netns_runs_plant_and_ecu_as_two_processes_on_udp_multicast(tmp_path
     rep = json.loads((out / "hil.json").read_text())
     assert rep["hil"]["plant_finished"] and rep["hil"]["cmd_rejects"] == 0 and rep["hil"]["meas_rejects"] == 0
     assert rep["comparison"]["max_abs_temp_diff_k"] < 0.02 and rep["bus_log_ok"], rep["bus_log_problems"]
+
+
+FILTER_INSIDE = r'''
+import json, sys, time
+import can
+from dbc.bus import attach_udp_filter, can_filters_for, rx_stats, set_receive_buffer
+group, port = sys.argv[1], int(sys.argv[2])
+sender = can.Bus(interface="udp_multicast", channel=group, port=port)
+def bus(**kw):
+    return can.Bus(interface="udp_multicast", channel=group, port=port, **kw)
+nodes = {}
+for node in ("ECU", "PLANT"):
+    b = bus(can_filters=can_filters_for(node))
+    set_receive_buffer(b, 8 << 20)
+    nodes[node] = (b, attach_udp_filter(b, can_filters_for(node)))
+tap = bus()
+set_receive_buffer(tap, 8 << 20)
+for i in range(0x800):                       # every standard ID once
+    sender.send(can.Message(arbitration_id=i, data=bytes([i & 0xFF] * 8), is_extended_id=False))
+    if i % 64 == 63:
+        time.sleep(0.005)
+sender.send(can.Message(arbitration_id=0x110 | 0x1000000, data=bytes(8), is_extended_id=True))
+sender.send(can.Message(arbitration_id=0x7A5, data=bytes(8), is_extended_id=False, timestamp=7))  # int: other layout
+time.sleep(0.2)
+def raw_ids(b):                              # what reached the socket: python-can's own filter bypassed
+    ids = []
+    while True:
+        msg, _ = b._recv_internal(0.0)
+        if msg is None:
+            return ids
+        ids.append([msg.arbitration_id, msg.is_extended_id])
+print(json.dumps({"nodes": {n: {"attached": a, "ids": raw_ids(b), "rx": rx_stats(b).as_dict()}
+                            for n, (b, a) in nodes.items()}, "tap": raw_ids(tap)}))
+'''
+
+
+def test_udp_node_bus_drops_foreign_ids_in_the_kernel(netns_ok, tmp_path):
+    """dbc.bus.attach_udp_filter: on udp_multicast a node's socket gets, of all 2048 standard IDs,
+    exactly the ones the DBC addresses to it (the BPF filter reads python-can's msgpack layout in
+    the kernel), a frame of another layout is passed up to python-can's own filter, an extended
+    frame with a matching low part is dropped; an unfiltered tap gets everything."""
+    from dbc.bus import can_filters_for
+
+    script = tmp_path / "filter.py"
+    script.write_text(FILTER_INSIDE)
+    group, port = run_group(str(tmp_path))
+    r = subprocess.run(netns_argv([sys.executable, str(script), group, str(port)]), capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert len(res["tap"]) == 0x800 + 2
+    for node, got in res["nodes"].items():
+        wanted = sorted(f["can_id"] for f in can_filters_for(node))
+        assert got["attached"] and got["rx"]["kernel_filter"] and got["rx"]["rcvbuf_bytes"] >= 8 << 20
+        assert sorted(i for i, ext in got["ids"] if i != 0x7A5) == wanted, node
+        assert [0x7A5, False] in got["ids"]          # unknown layout (int timestamp): passed up
+        print(f"{node}: {len(got['ids'])} of {len(res['tap'])} frames reached the socket")
