@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The udp_multicast rig in a private network namespace against a bare python-can ping-pong.
 
-    .venv/bin/python benchmarks/bench_netns.py --json benchmarks/netns_results.json   # whole UDDS (~3 min)
+    .venv/bin/python benchmarks/bench_netns.py --stages --json benchmarks/netns_results.json   # whole UDDS (~3 min)
     .venv/bin/python benchmarks/bench_netns.py --quick                               # 30 s of UDDS, ~20 s
 
 Everything runs inside one private network namespace (btms_hil.netns: only ``lo``), the way
@@ -23,6 +23,11 @@ Everything runs inside one private network namespace (btms_hil.netns: only ``lo`
    round trip p50 (issue 11's target: within 3x) and of the bare echo's receive-to-send p50
    (the same span without the rig); the application's share (step wall minus turnaround) is
    split off.
+
+``--stages`` adds where the time goes: the nodes' BTMS_STAGE_TRACE records of each sample's path
+through the ECU (kernel receive stamp, receive check, sampling rule, loop, application, pack,
+send) and of each plant step (lateness, command, frames, CSV row, physics), p50/p99 per stage.
+The rig runs with ``btms hil --pin-cpus`` (plant and ECU on a CPU each; ``--no-pin``: without).
 
 Timings are printed with the machine load (os.getloadavg) and written as JSON for
 benchmarks/render.py (the README's netns block); nothing is asserted.
@@ -155,7 +160,7 @@ def cpu_stall_us() -> int | None:
     return int(line.rsplit("total=", 1)[1])
 
 
-def rig(duration_s: float, out: Path) -> dict:
+def rig(duration_s: float, out: Path, pin_cpus: bool = True) -> dict:
     """``btms hil --netns`` (we are inside the namespace already) on UDDS, rule-based thermostat."""
     import yaml
 
@@ -177,7 +182,8 @@ def rig(duration_s: float, out: Path) -> dict:
     stall0 = cpu_stall_us()
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(path), "--netns", "--quiet", "--out",
-                    str(out / "run")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+                    str(out / "run"), *(["--pin-cpus"] if pin_cpus else [])], cwd=ROOT, check=True,
+                   stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     stall1 = cpu_stall_us()
     run = out / "run"
@@ -187,7 +193,7 @@ def rig(duration_s: float, out: Path) -> dict:
     rt, ta, sw = ecu["round_trip_s"][ok], ecu["turnaround_s"][ok], ecu["step_wall_s"][ok]
     plant = json.loads((run / "plant_summary.json").read_text())
     h = rep["hil"]
-    return {"scenario": RIG_SCENARIO, "controller": "rule_based", "cycle": scn.cycle,
+    return {"scenario": RIG_SCENARIO, "controller": "rule_based", "cycle": scn.cycle, "pin_cpus": pin_cpus,
             "plant_time_s": plant["plant_time_s"], "realtime_factor": RIG_FACTOR, "plant_step_s": PLANT_STEP_S,
             "bus": rep["run"]["bus"], "mode": rep["run"]["mode"], "wall_s": wall, "load": load,
             "load_end": _load(), "plant_wall_s": plant["wall_s"],
@@ -201,7 +207,51 @@ def rig(duration_s: float, out: Path) -> dict:
             "overhead_p99_s": _pct(rt - ta, 99), "app_overhead_p50_s": _pct(sw - ta, 50),
             "outside_app_p50_s": _pct(rt - sw, 50), "cmd_rejects": h["cmd_rejects"],
             "meas_rejects": h["meas_rejects"], "max_abs_temp_diff_k": rep["comparison"]["max_abs_temp_diff_k"],
-            "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log)}
+            "bus_log_ok": rep["bus_log_ok"], "cpu_costs_s": frame_costs(run / scn.rig.bus_log),
+            "pack_wall_s": cold_costs(),
+            **({"stages": stages(run)} if (run / "ecu_stages.csv").exists() else {})}
+
+
+#: (label, later column, earlier column) of the ECU's path of one sample (ecu_ctrl.node.TRACE_COLUMNS)
+ECU_STAGES = (("kernel stamp -> rx callback", "callback", "stamp"), ("E2E check + decode", "checked", "callback"),
+              ("sampling rule -> queue put", "put", "checked"), ("queue put -> main thread got", "got", "put"),
+              ("main: checks, sample assembled", "assembled", "got"), ("application step", "stepped", "assembled"),
+              ("pack", "packed", "stepped"), ("bus.send", "sent", "packed"), ("total: stamp -> sent", "sent", "stamp"))
+#: the plant's step (plant_sim.node.TRACE_COLUMNS)
+PLANT_STAGES = (("wake-up lateness", "woke", "deadline"), ("command + measurement", "chosen", "woke"),
+                ("frames (pack + send)", "sent", "chosen"), ("CSV row", "recorded", "sent"),
+                ("physics", "stepped", "recorded"), ("total: deadline -> done", "stepped", "deadline"))
+
+
+def _read_stages(path: Path) -> dict[str, np.ndarray]:
+    rows = path.read_text().splitlines()
+    cols = rows[0].split(",")
+    a = np.array([[float(v) for v in r.split(",")] for r in rows[1:]], float).reshape(-1, len(cols))
+    return {c: a[:, i] for i, c in enumerate(cols)}
+
+
+def stages(run: Path) -> dict:
+    """p50/p99 (s) of each stage of the ECU's sample path and of the plant's step, from the nodes'
+    BTMS_STAGE_TRACE files; the plant's also for its overrun steps alone."""
+    e, p = _read_stages(run / "ecu_stages.csv"), _read_stages(run / "plant_stages.csv")
+    out = {"ecu": {}, "plant": {}, "plant_overrun_steps": {}}
+
+    def p50_p99(d):                             # None where there is nothing to rank (strict JSON)
+        return [_pct(d, 50), _pct(d, 99)] if len(d) else None
+
+    for label, b, a in ECU_STAGES:
+        out["ecu"][label] = p50_p99(e[b] - e[a])
+    out["ecu"]["share of samples the main thread was already waiting"] = float(np.mean(e["wait"] < e["put"]))
+    out["ecu"]["samples"] = int(len(e["k"]))
+    wall_step = float(np.median(np.diff(p["deadline"]))) if len(p["deadline"]) > 1 else float("nan")
+    over = p["stepped"] > p["deadline"] + wall_step
+    for label, b, a in PLANT_STAGES:
+        d = p[b] - p[a]
+        out["plant"][label] = p50_p99(d)
+        out["plant_overrun_steps"][label] = p50_p99(d[over])
+    out["plant"]["of it packing"] = p50_p99(p["pack_s"])
+    out["plant"]["steps"], out["plant"]["overrun steps"] = int(len(p["k"])), int(over.sum())
+    return out
 
 
 def frame_costs(log: Path, n: int = 2000) -> dict:
@@ -249,6 +299,34 @@ def frame_costs(log: Path, n: int = 2000) -> dict:
     return out
 
 
+def cold_costs(n: int = 20) -> dict:
+    """Wall time of one ECU_FAN_COMMAND pack (the ECU's per-sample work in miniature) in a loop,
+    and as the first call after sleeping 1 ms (the plant's step) and 100 ms (the ECU's sample at
+    10x): code that runs once per period runs out of cold caches, and on a shared VM that costs
+    several times its CPU time in a loop."""
+    from dbc import Packer
+
+    pk = Packer("ECU", None)
+
+    def pack():
+        pk.pack("ECU_FAN_COMMAND", FanVelocityCmd=12.0, TemperingPowerCmd=0.0, ControllerMode=1,
+                ControlStep=7).to_message()
+
+    out = {}
+    for label, gap_s in (("in a loop", 0.0), ("after 1 ms asleep", 0.001), ("after 100 ms asleep", 0.1)):
+        ts = []
+        for _ in range(n):
+            if gap_s:
+                time.sleep(gap_s)
+            else:
+                pack()
+            t0 = time.perf_counter()
+            pack()
+            ts.append(time.perf_counter() - t0)
+        out[label] = float(np.median(ts))
+    return out
+
+
 def host() -> dict:
     import can
 
@@ -261,9 +339,15 @@ def host() -> dict:
                 python_can=can.__version__, kernel=platform.release(), commit=commit)
 
 
-def measure(quick: bool) -> dict:
+def measure(quick: bool, rig_only_s: float = 0.0, pin_cpus: bool = True) -> dict:
     from btms_hil.netns import run_group
 
+    if rig_only_s:
+        data = {"quick": True, "load_start": _load(), "host": host()}
+        with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
+            data["rig"] = rig(rig_only_s, Path(tmp), pin_cpus)
+        data["load_end"] = _load()
+        return data
     group, port = run_group(f"bench-netns-{os.getpid()}")
     n = 500 if quick else 5000
     data = {"schema": 1, "quick": quick, "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -272,7 +356,7 @@ def measure(quick: bool) -> dict:
             "ping_pong": [ping_pong(n, mode, group, port) for mode in ("direct", "notifier")]
             + [ping_pong(n, "notifier", group, port, burst=BURST)]}
     with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
-        data["rig"] = rig(30.0 if quick else 0.0, Path(tmp))
+        data["rig"] = rig(30.0 if quick else 0.0, Path(tmp), pin_cpus)
     data["load_end"] = _load()
     bare = data["ping_pong"][0]
     r = data["rig"]
@@ -285,13 +369,18 @@ def report(d: dict) -> list[str]:
     us = lambda s: f"{s * 1e6:.0f} µs"          # noqa: E731
     out = [f"# load average {d['load_start']} -> {d['load_end']} ({d['host']['cpus']} CPUs), python-can "
            f"{d['host']['python_can']}, inside a private network namespace (only lo)"]
-    for p in d["ping_pong"]:
+    for p in d.get("ping_pong", []):
         out.append(f"bare ping-pong ({p['mode']}) {p['frames']} frames, lost {p['lost']}: round trip p50 "
                    f"{us(p['rtt_p50_s'])}, p99 {us(p['rtt_p99_s'])}; echo receive-to-send p50 "
                    f"{us(p['echo_p50_s'])}, p99 {us(p['echo_p99_s'])} (load {p['load'][0]:.2f})")
     r = d["rig"]
+    for node, st in r.get("stages", {}).items():
+        out.append(f"  stages {node} (p50 / p99):")
+        out += [f"    {k:52s} " + (f"{us(v[0]):>8s} / {us(v[1]):>8s}" if isinstance(v, list) else
+                                   "-" if v is None else f"{v:g}") for k, v in st.items()]
     out += [f"rig: {r['scenario']} ({r['plant_time_s']:.0f} s of {r['cycle']}), {r['plant_step_s'] * 1e3:g} ms "
-            f"plant step at {r['realtime_factor']:g}x ({r['achieved_factor']:.2f}x achieved, finished "
+            f"plant step at {r['realtime_factor']:g}x{' (--pin-cpus)' if r.get('pin_cpus') else ''} "
+            f"({r['achieved_factor']:.2f}x achieved, finished "
             f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
             f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI)",
             f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps, lateness p99 "
@@ -302,8 +391,10 @@ def report(d: dict) -> list[str]:
             f"  of it: application around the controller p50 {us(r['app_overhead_p50_s'])}, receive + hand-off + "
             f"send p50 {us(r['outside_app_p50_s'])}",
             "  CPU per call (thread time, median): " + ", ".join(f"{k} {us(v)}" for k, v in r["cpu_costs_s"].items()),
-            f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target <= 3x); "
-            f"/ bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x"]
+            "  one pack (wall, median): " + ", ".join(f"{k} {us(v)}" for k, v in r.get("pack_wall_s", {}).items())]
+    if "overhead_over_ping_pong_p50" in d:
+        out.append(f"overhead p50 / bare ping-pong round trip p50 = {d['overhead_over_ping_pong_p50']:.1f}x (target "
+                   f"<= 3x); / bare echo receive-to-send p50 = {d['overhead_over_echo_p50']:.1f}x")
     return out
 
 
@@ -311,8 +402,18 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="500 pings, 30 s of UDDS (seconds, not minutes)")
     ap.add_argument("--json", type=Path, help="write the numbers here (benchmarks/netns_results.json for the README)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also time each stage of the ECU's sample path and of the plant's step (the nodes' "
+                         "BTMS_STAGE_TRACE records) and print their p50/p99")
+    ap.add_argument("--rig-only", type=float, default=0.0, metavar="S",
+                    help="only the rig, on S seconds of UDDS (no ping-pong; for the stage timings)")
+    ap.add_argument("--no-pin", action="store_true", help="the rig without btms hil --pin-cpus")
     args = ap.parse_args(argv)
     from btms_hil import netns
+    from dbc.node_runtime import STAGE_TRACE_ENV
+
+    if args.stages:
+        os.environ[STAGE_TRACE_ENV] = "1"          # inherited by the launcher and its nodes
 
     if not netns.inside():
         why = netns.unavailable()
@@ -321,7 +422,8 @@ def main(argv=None) -> int:
             return 2
         return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
                                                  *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
-    data = measure(args.quick)
+    data = measure(args.quick, args.rig_only, not args.no_pin)
+    data["command"] = " ".join(["benchmarks/bench_netns.py", *(sys.argv[1:] if argv is None else argv)])
     print("\n".join(report(data)))
     if args.json:
         args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")
