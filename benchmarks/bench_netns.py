@@ -27,7 +27,8 @@ Everything runs inside one private network namespace (btms_hil.netns: only ``lo`
 ``--stages`` adds where the time goes: the nodes' BTMS_STAGE_TRACE records of each sample's path
 through the ECU (kernel receive stamp, receive check, sampling rule, loop, application, pack,
 send) and of each plant step (lateness, command, frames, CSV row, physics), p50/p99 per stage.
-The rig runs with ``btms hil --pin-cpus`` (plant and ECU on a CPU each; ``--no-pin``: without).
+The rig runs with ``btms hil --pin-cpus`` (plant and ECU on a CPU each, the default on two or more CPUs;
+``--no-pin``: ``--no-pin-cpus``).
 
 Timings are printed with the machine load (os.getloadavg) and written as JSON for
 benchmarks/render.py (the README's netns block); nothing is asserted.
@@ -182,7 +183,7 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True) -> dict:
     stall0 = cpu_stall_us()
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(path), "--netns", "--quiet", "--out",
-                    str(out / "run"), *(["--pin-cpus"] if pin_cpus else [])], cwd=ROOT, check=True,
+                    str(out / "run"), *(["--pin-cpus"] if pin_cpus else ["--no-pin-cpus"])], cwd=ROOT, check=True,
                    stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     stall1 = cpu_stall_us()
@@ -407,7 +408,7 @@ def main(argv=None) -> int:
                          "BTMS_STAGE_TRACE records) and print their p50/p99")
     ap.add_argument("--rig-only", type=float, default=0.0, metavar="S",
                     help="only the rig, on S seconds of UDDS (no ping-pong; for the stage timings)")
-    ap.add_argument("--no-pin", action="store_true", help="the rig without btms hil --pin-cpus")
+    ap.add_argument("--no-pin", action="store_true", help="the rig with btms hil --no-pin-cpus")
     args = ap.parse_args(argv)
     from btms_hil import netns
     from dbc.node_runtime import STAGE_TRACE_ENV

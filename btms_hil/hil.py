@@ -29,6 +29,7 @@ few plant steps into the sample), and the ECU's turnaround of sample k.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -328,7 +329,7 @@ def node_scenario_file(scn: Scenario, out: Path) -> str:
 
 
 def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = True,
-                  rt_priority: int = 0, pin_cpus: bool = False) -> dict:
+                  rt_priority: int = 0, pin_cpus: bool | None = None) -> dict:
     """Plant and ECU as two OS processes on the scenario's bus (same python executable).  With
     ``faults:`` the ECU is on the next channel (vcan0 -> vcan1, ``faults.ecu_channel``), the
     fault gateway runs in this process between the two, and a ``restart`` fault kills a node
@@ -354,7 +355,8 @@ def run_processes(scn: Scenario, out: Path, trip_csv: Path, *, progress: bool = 
     if rt_priority:
         ecu_cmd += ["--rt-priority", str(_ecu_priority(rt_priority))]
         plant_cmd += ["--rt-priority", str(rt_priority)]
-    cpus = node_cpus() if pin_cpus else None
+    # pinned by default where the launcher may use two CPUs (None); True insists, False never pins
+    cpus = node_cpus(required=bool(pin_cpus)) if pin_cpus is not False else None
     if cpus:
         plant_cmd += ["--cpu", str(cpus[0])]
         ecu_cmd += ["--cpu", str(cpus[1])]
@@ -747,7 +749,7 @@ class HilResult:
 
 
 def record_hil(scn: Scenario, out: Path, *, in_process: bool = False, progress: bool = True,
-               rt_priority: int = 0, pin_cpus: bool = False) -> dict:
+               rt_priority: int = 0, pin_cpus: bool | None = None) -> dict:
     """Steps 2-4: the trip prediction, the two nodes and the bus log in ``out``."""
     trip_csv = trip_prediction(scn, out)
     load0 = os.getloadavg()[0]
@@ -770,7 +772,7 @@ def report_hil(scn: Scenario, out: Path, *, progress: bool = True) -> dict:
 
 
 def run_hil(scn: Scenario, out: str | Path, *, in_process: bool = False, progress: bool = True,
-            rt_priority: int = 0, force: bool = False, pin_cpus: bool = False) -> HilResult:
+            rt_priority: int = 0, force: bool = False, pin_cpus: bool | None = None) -> HilResult:
     """The whole HIL experiment for one scenario in a run folder; returns the report's numbers."""
     with RunFolder(Path(out), force=force) as folder:
         record_hil(scn, folder.path, in_process=in_process, progress=progress, rt_priority=rt_priority,
@@ -793,10 +795,11 @@ def main(argv=None, prog: str = "btms hil") -> int:
     ap.add_argument("--bus-log", metavar="NAME", help="bus recording in the run folder, format by suffix: .log "
                                                       "(candump), .asc, .blf, .trc, .mf4 (default rig.bus_log)")
     add_rt_priority(ap, "the plant loop (the ECU at N-1)")
-    ap.add_argument("--pin-cpus", action="store_true",
+    ap.add_argument("--pin-cpus", action=argparse.BooleanOptionalAction, default=None,
                     help="two processes: pin the plant and the ECU to a CPU each (the last two this launcher may "
-                         "use); unpinned, the kernel wakes the ECU for the plant's frames on the plant's CPU, "
-                         "where it waits out the plant's step (benchmarks/bench_netns.py --stages)")
+                         "use; default: on when it may use two or more); unpinned, the kernel wakes the ECU for "
+                         "the plant's frames on the plant's CPU, where it waits out the plant's step "
+                         "(benchmarks/bench_netns.py --stages)")
     phase = ap.add_mutually_exclusive_group()
     phase.add_argument("--prepare", action="store_true",
                        help="validate, check the bus and write trip_prediction.csv (split machines: btms ecu "

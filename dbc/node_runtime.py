@@ -86,9 +86,14 @@ class PollingReader:
         self._thread.join(timeout)
 
 
+def allowed_cpus() -> list[int]:
+    """The CPUs this process may run on (its affinity mask), in order."""
+    return sorted(os.sched_getaffinity(0))
+
+
 def cpu_arg(text: str) -> int:
     """``--cpu N``: a CPU number this process may run on."""
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = allowed_cpus()
     try:
         value = int(text)
     except ValueError:
@@ -111,13 +116,16 @@ def pin_to_cpu(cpu: int | None) -> None:
     try:
         os.sched_setaffinity(0, {cpu})
     except OSError as exc:
-        raise ConfigError(f"--cpu {cpu}: {exc} (allowed: {sorted(os.sched_getaffinity(0))})") from None
+        raise ConfigError(f"--cpu {cpu}: {exc} (allowed: {allowed_cpus()})") from None
 
 
-def node_cpus() -> tuple[int, int]:
-    """(plant, ECU) CPUs of ``--pin-cpus``: the last two this process may use."""
-    allowed = sorted(os.sched_getaffinity(0))
+def node_cpus(required: bool = True) -> tuple[int, int] | None:
+    """(plant, ECU) CPUs of ``--pin-cpus``: the last two this process may use (fewer than two:
+    ConfigError if ``required``, else None)."""
+    allowed = allowed_cpus()
     if len(allowed) < 2:
+        if not required:
+            return None
         raise ConfigError(f"--pin-cpus: needs two CPUs, this process may use {allowed} (allowed: without "
                           f"--pin-cpus)")
     return allowed[-1], allowed[-2]

@@ -75,6 +75,7 @@ from dbc.node_runtime import (
     EventLog,
     add_cpu,
     add_rt_priority,
+    allowed_cpus,
     install_stop_handlers,
     pct_ms,
     pin_to_cpu,
@@ -171,6 +172,7 @@ class EcuStats:
     preview_outside_steps: int = 0  # samples whose plant time lay outside the trip prediction
     events: dict = field(default_factory=dict)               # event -> count (ecu_events.csv)
     receive: dict = field(default_factory=dict)              # dbc.node_runtime.receive_report
+    cpus: list = field(default_factory=list)                 # the CPUs it ran on (btms hil pins one each)
 
 
 @dataclass(frozen=True)
@@ -601,6 +603,7 @@ class EcuNode:
         st.meas_timeouts = dict(self._receiver.timeout_episodes)
         st.events = dict(self.events.counts)
         st.receive = receive_report(self.monitor, self.bus)
+        st.cpus = allowed_cpus()
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             write_json(self.out_dir / "ecu_summary.json", st.__dict__)

@@ -56,6 +56,7 @@ from dbc.node_runtime import (
     EventLog,
     add_cpu,
     add_rt_priority,
+    allowed_cpus,
     install_stop_handlers,
     pct_ms,
     pin_to_cpu,
@@ -123,6 +124,7 @@ class PlantStats:
     first_conflict_bus_s: float = math.nan      # its bus time stamp
     events: dict = field(default_factory=dict)       # event -> count (plant_events.csv)
     receive: dict = field(default_factory=dict)      # dbc.node_runtime.receive_report
+    cpus: list = field(default_factory=list)                 # the CPUs it ran on (btms hil pins one each)
 
 
 # ---------------------------------------------------------------------------- node
@@ -427,6 +429,7 @@ class PlantNode:
         st.cmd_rejects = self.monitor.rejects(COMMAND)
         st.events = dict(self.events.counts)
         st.receive = receive_report(self.monitor, self.bus)
+        st.cpus = allowed_cpus()
         if self.verifier is not None:
             st.receive["secoc"] = dict(self.verifier.counts)
         if self.out_dir:

@@ -9,6 +9,7 @@ other than lo rose by less than that (the frames were not sent there).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -125,6 +126,14 @@ def test_hil_netns_runs_plant_and_ecu_as_two_processes_on_udp_multicast(tmp_path
     rep = json.loads((out / "hil.json").read_text())
     assert rep["hil"]["plant_finished"] and rep["hil"]["cmd_rejects"] == 0 and rep["hil"]["meas_rejects"] == 0
     assert rep["comparison"]["max_abs_temp_diff_k"] < 0.02 and rep["bus_log_ok"], rep["bus_log_problems"]
+    # by default each node runs on a CPU of its own where the launcher may use two (the last two)
+    cpus = sorted(os.sched_getaffinity(0))
+    plant_cpus = json.loads((out / "plant_summary.json").read_text())["cpus"]
+    ecu_cpus = json.loads((out / "ecu_summary.json").read_text())["cpus"]
+    if len(cpus) >= 2:
+        assert (plant_cpus, ecu_cpus) == ([cpus[-1]], [cpus[-2]])
+    else:
+        assert plant_cpus == ecu_cpus == cpus
 
 
 FILTER_INSIDE = r'''
