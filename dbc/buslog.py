@@ -138,6 +138,18 @@ class LoggedBus:
                 self.received += 1
         return msg
 
+    def recv_queued(self, max_frames: int) -> list[can.Message]:
+        """dbc.bus.recv_queued on the wrapped bus, each frame logged as ``recv`` logs it."""
+        from .bus import recv_queued
+
+        frames = recv_queued(self.wrapped, max_frames)
+        if frames:
+            with self._lock:
+                for msg in frames:
+                    self._log.on_message_received(msg)
+                self.received += len(frames)
+        return frames
+
     def shutdown(self) -> None:
         with self._lock:
             self._log.stop()

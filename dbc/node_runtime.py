@@ -62,9 +62,12 @@ class PollingReader:
         self._thread.start()
 
     def _drain(self) -> None:
-        while (msg := self.bus.recv(0.0)) is not None:
-            for listener in self.listeners:
-                listener.on_message_received(msg)
+        from .bus import recv_queued
+
+        while frames := recv_queued(self.bus, 1024):
+            for msg in frames:
+                for listener in self.listeners:
+                    listener.on_message_received(msg)
 
     def _run(self) -> None:
         try:

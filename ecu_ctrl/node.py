@@ -66,7 +66,7 @@ import can
 from btms_schema import BtmsError, ConfigError, RigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, load_database
-from dbc.bus import open_bus
+from dbc.bus import open_bus, recv_queued
 from dbc.buslog import check_bus_log_path, log_bus
 from dbc.node_runtime import (
     EXIT_USAGE,
@@ -493,10 +493,7 @@ class EcuNode:
                         break
                     if left <= 0.0:         # a stream of frames completing no sample: housekeeping first
                         return None
-            for _ in range(self.DRAIN_MAX):
-                msg = recv(0.0)
-                if msg is None:
-                    break
+            for msg in recv_queued(self.bus, self.DRAIN_MAX):
                 on_frame(msg)
         except can.CanError as exc:
             raise RigError(f"the CAN receive failed: {type(exc).__name__}: {exc}") from exc

@@ -47,7 +47,7 @@ import numpy as np
 from btms_schema import BtmsError, ConfigError, RigError
 from btms_schema.scenario import ScenarioFile, load_scenario_file
 from dbc import MessageMonitor, Packer, cycle_time_s, load_database, signal_range
-from dbc.bus import open_bus
+from dbc.bus import open_bus, recv_queued
 from dbc.buslog import check_bus_log_path, log_bus
 from dbc.node_runtime import (
     EXIT_USAGE,
@@ -356,12 +356,9 @@ class PlantNode:
         and every frame still carries its bus receive time stamp, which is all the command's
         supervision uses.  Before ``_step_clock`` moves on, so a frame is judged against the step
         that was current when it arrived (SecOC freshness)."""
-        on_frame, recv = self._listener.on_message_received, self.bus.recv
+        on_frame = self._listener.on_message_received
         try:
-            for _ in range(self.RECEIVE_MAX):
-                msg = recv(0.0)
-                if msg is None:
-                    return
+            for msg in recv_queued(self.bus, self.RECEIVE_MAX):
                 on_frame(msg)
         except can.CanError as exc:
             raise RigError(f"the CAN receive failed: {type(exc).__name__}: {exc}") from exc

@@ -372,6 +372,44 @@ class TestNodeReceivePath:
             for bus in nodes.values():
                 bus.shutdown()
 
+    def test_recv_queued_reads_past_the_frames_a_filter_drops(self, buses, tmp_path):
+        """A node that reads once per step (the plant) takes what is queued with
+        dbc.bus.recv_queued: a babbler's frames on foreign IDs, queued ahead of the commands,
+        do not hide them (python-can's recv(0) returns None at the first filtered frame where the
+        filter is in software); through LoggedBus too, each frame logged once."""
+        from dbc.bus import recv_queued, rx_stats
+        from dbc.buslog import log_bus
+        cfg = BusConfig(interface=buses.interface, channel=buses.channel)
+        packer = Packer("ECU")
+        commands = [packer.pack("ECU_FAN_COMMAND", FanVelocityCmd=float(k), TemperingPowerCmd=0.0, ControllerMode=0,
+                                ControlStep=k).to_message() for k in range(3)]
+        plain = open_bus(cfg, node="PLANT")
+        logged = log_bus(open_bus(cfg, node="PLANT"), tmp_path / "plant.log")
+        open_buses = [plain, logged]
+        try:
+            for cmd in commands:
+                for i in range(20):                  # a babbler on IDs the plant does not receive
+                    buses.ecu.send(can.Message(arbitration_id=0x700 + i, data=bytes(8), is_extended_id=False))
+                buses.ecu.send(cmd)
+            time.sleep(0.5 if buses.interface == "socketcan" else 0.05)   # all queued (the guest is slow)
+            for bus in (plain, logged):
+                got = recv_queued(bus, 64)
+                assert [bytes(m.data) for m in got] == [bytes(c.data) for c in commands]
+                assert recv_queued(bus, 64) == []
+            open_buses.remove(logged)
+            logged.shutdown()                        # closes the log
+            assert len((tmp_path / "plant.log").read_text().splitlines()) == len(commands)
+            if not rx_stats(plain).kernel_filter:    # what recv(0) in a loop would have read
+                for cmd in commands:
+                    for i in range(20):
+                        buses.ecu.send(can.Message(arbitration_id=0x700 + i, data=bytes(8), is_extended_id=False))
+                    buses.ecu.send(cmd)
+                time.sleep(0.05)
+                assert plain.recv(0.0) is None       # the head of its queue is a filtered frame
+        finally:
+            for bus in open_buses:
+                bus.shutdown()
+
 
 def test_open_bus_for_an_unknown_node_names_the_nodes():
     from btms_schema.errors import ContractError
