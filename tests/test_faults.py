@@ -426,11 +426,13 @@ def test_ecu_flags_a_plant_time_outside_the_trip_prediction():
 
 
 def test_ecu_loop_stops_on_a_signal_whose_handler_outlasts_the_wait():
-    """The ECU's main loop waits for samples with a 10 ms timeout.  A stop signal whose handler
-    takes longer than what is left of that wait (a CPU-starved VM) once made CPython's
-    SimpleQueue.get retry with a negative timeout, i.e. forever: after a plant kill no frame
-    woke it and the ECU ignored SIGINT (the VM kill -9 test failed 1 run in 4).  Run in the main
-    thread, as in the node process; SIGALRM breaks a hang so the test fails instead of hanging."""
+    """The ECU's main loop waits for frames with a 10 ms timeout (today in the bus's recv; once in
+    a queue filled by a receive thread).  A stop signal whose handler takes longer than what is
+    left of that wait (a CPU-starved VM) once made CPython's SimpleQueue.get retry with a
+    negative timeout, i.e. forever: after a plant kill no frame woke it and the ECU ignored
+    SIGINT (the VM kill -9 test failed 1 run in 4).  Any wait the loop uses must return.  Run in
+    the main thread, as in the node process; SIGALRM breaks a hang so the test fails instead of
+    hanging."""
     import os
     import signal
 
