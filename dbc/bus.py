@@ -89,6 +89,30 @@ def open_bus(cfg: RigConfig, *, node: str | None = None, db=None, rcvbuf_bytes: 
     return bus
 
 
+def recv_queued(bus, max_frames: int) -> list[can.Message]:
+    """The frames already queued on ``bus`` that its filters pass, oldest first, at most
+    ``max_frames``, without waiting.  Not ``bus.recv(0)`` in a loop: where python-can filters in
+    software (``virtual``; on ``udp_multicast`` what the BPF filter passes up) ``recv(0)`` returns
+    None as soon as the frame at the head of the queue is filtered out, though others wait
+    behind it -- a babbling node then starves a node that reads once per step of its own frames
+    (the packaged babbling_node case at 1x: 97.9 s of safe fan).  Reads python-can's backend
+    hook ``_recv_internal`` the way ``BusABC.recv`` does, at most ``4 * max_frames`` times (a
+    flood of filtered frames is bounded too).  A bus with its own ``recv_queued``
+    (dbc.buslog.LoggedBus, which logs what it returns) is asked for it."""
+    if hasattr(type(bus), "recv_queued"):
+        return bus.recv_queued(max_frames)
+    out: list[can.Message] = []
+    for _ in range(4 * max_frames):
+        msg, filtered = bus._recv_internal(timeout=0.0)
+        if msg is None:
+            break
+        if filtered or bus._matches_filters(msg):
+            out.append(msg)
+            if len(out) >= max_frames:
+                break
+    return out
+
+
 # -- kernel filters for python-can's udp_multicast bus
 #
 # python-can filters udp_multicast frames in recv(), in Python: every process on the group wakes
@@ -107,31 +131,6 @@ _ACCEPT, _DROP = 0xFFFFFFFF, 0
 #: msgpack bytes the filter checks: fixmap(11), fixstr(9) "timestamp", float64, fixstr(14) "arbitration_id"
 _MSGPACK_SIGNATURE = ((0, 0x8B), (1, 0xA9), (11, 0xCB), (20, 0xAE))
 _ID_TYPE_AT, _ID_AT = 35, 36          # the id's msgpack type byte, then its value (uint8/16/32)
-
-
-def recv_queued(bus, max_frames: int) -> list[can.Message]:
-    """The frames already queued on ``bus`` that its filters pass, oldest first, at most
-    ``max_frames``, without waiting.  Not ``bus.recv(0)`` in a loop: where python-can filters in
-    software (``virtual``; on ``udp_multicast`` what the BPF filter passes up) ``recv(0)`` returns
-    None as soon as the frame at the head of the queue is filtered out, though others wait
-    behind it -- a babbling node then starves a node that reads once per step of its own frames
-    (the packaged babbling_node case at 1x: 97.9 s of safe fan).  Reads python-can's backend
-    hook ``_recv_internal`` the way ``BusABC.recv`` does, at most ``4 * max_frames`` times (a
-    flood of filtered frames is bounded too).  A bus with its own ``recv_queued``
-    (dbc.buslog.LoggedBus, which logs what it returns) is asked for it."""
-    own = getattr(type(bus), "recv_queued", None)
-    if own is not None:
-        return bus.recv_queued(max_frames)
-    out: list[can.Message] = []
-    for _ in range(4 * max_frames):
-        msg, filtered = bus._recv_internal(timeout=0.0)
-        if msg is None:
-            break
-        if filtered or bus._matches_filters(msg):
-            out.append(msg)
-            if len(out) >= max_frames:
-                break
-    return out
 
 
 def udp_filter_program(ids) -> list[tuple[int, int, int, int]]:

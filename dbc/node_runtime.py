@@ -18,6 +18,8 @@ import numpy as np
 
 from btms_schema import ConfigError, RigError
 
+from .bus import recv_queued, rx_stats
+
 #: exit status of every command for a user error (bad scenario, option or missing bus)
 EXIT_USAGE = 2
 
@@ -62,8 +64,6 @@ class PollingReader:
         self._thread.start()
 
     def _drain(self) -> None:
-        from .bus import recv_queued
-
         while frames := recv_queued(self.bus, 1024):
             for msg in frames:
                 for listener in self.listeners:
@@ -300,7 +300,6 @@ def receive_report(monitor, bus=None) -> dict:
     kernel filter on, buffer granted, frames dropped on a full queue; None off socketcan).
     Frames the kernel dropped also appear as counter gaps (``lost``): the two overlap.
     The monitor's events are left for the node to drain and log as they come."""
-    from dbc.bus import rx_stats
     return {"messages": {name: monitor.counts(name) for name in monitor.message_names},
             "totals": monitor.counts(),
             "rx": None if bus is None else rx_stats(bus).as_dict()}
