@@ -110,12 +110,16 @@ def _run(cmd: list[str]) -> int:
     return subprocess.call([str(c) for c in cmd], cwd=ROOT)
 
 
-def record_in_vm(yaml_path: Path, out: Path, timeout_s: int) -> dict:
+def _rt(rt_priority: int) -> list[str]:
+    return ["--rt-priority", str(rt_priority)] if rt_priority else []
+
+
+def record_in_vm(yaml_path: Path, out: Path, timeout_s: int, rt_priority: int = 0) -> dict:
     """Plant + ECU on the guest's vcan0; retried when the guest fails before the command runs."""
     _prebuild_fast_nmpc()
     for attempt in range(1, VM_RETRIES + 1):
         rc = _run([VM, "--timeout", str(timeout_s), "--", RUN_HIL, yaml_path, "--out", out, "--force",
-                   "--no-report", "--quiet"])
+                   "--no-report", "--quiet", *_rt(rt_priority)])
         if rc == 0:
             return {"vm_attempts": attempt}
         if rc != 125:
@@ -156,7 +160,7 @@ def plant_lag_s(out: Path, rtf: float) -> dict:
     return {"plant_lag_max_s": float(lag.max()), "plant_lag_final_s": float(lag[-1])}
 
 
-def record(run_id: str, vm_timeout_s: int) -> dict:
+def record(run_id: str, vm_timeout_s: int, rt_priority: int = 0) -> dict:
     """Run one experiment into its folder; its timing and load go to ``experiment_run.json`` there."""
     yaml_path, _scn = scenario_file(run_id)
     where = RUNS_PLAN[run_id][1]
@@ -166,16 +170,22 @@ def record(run_id: str, vm_timeout_s: int) -> dict:
     t0 = time.perf_counter()
     extra = {}
     if where == "vm":
-        extra = record_in_vm(yaml_path, out, vm_timeout_s)
+        # the throw-away guest runs as root: its plant under SCHED_FIFO, as make demo
+        from btms_hil.demo import GUEST_RT_PRIORITY
+
+        rt_priority = rt_priority or GUEST_RT_PRIORITY
+        extra = record_in_vm(yaml_path, out, vm_timeout_s, rt_priority)
         extra["wall_record_s"] = time.perf_counter() - t0
         load_mid, qemu_after = _load(), _qemu_count()
         rc = _run([py, "-m", "btms_hil.cli", "hil", yaml_path, "--out", out, "--report-only", "--quiet"])
     else:
-        rc = _run([py, "-m", "btms_hil.cli", "hil", yaml_path, "--netns", "--out", out, "--force", "--quiet"])
+        rc = _run([py, "-m", "btms_hil.cli", "hil", yaml_path, "--netns", "--out", out, "--force", "--quiet",
+                   *_rt(rt_priority)])
         load_mid, qemu_after = _load(), _qemu_count()
     if rc not in (0, 4):                     # 4: complete, its verdict INVALID (in hil.json's validity)
         raise RunFailed(f"{run_id} failed (exit {rc}); the run folder is {out}")
-    meta = dict(wall_s=time.perf_counter() - t0, load_start=load_start, load_after_record=load_mid,
+    meta = dict(wall_s=time.perf_counter() - t0, rt_priority=rt_priority, load_start=load_start,
+                load_after_record=load_mid,
                 load_end=_load(), qemu_running=max(qemu_before, qemu_after),
                 measured_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **extra)
     (out / "experiment_run.json").write_text(json.dumps(meta, indent=1) + "\n")
@@ -190,7 +200,8 @@ def extract(run_id: str) -> dict:
     meta = json.loads((out / "experiment_run.json").read_text())
     rep = json.loads((out / "hil.json").read_text())
     run = json.loads((out / "run.json").read_text())
-    cmd = f"benchmarks/hil_experiment.py --only {run_id} --json benchmarks/hil_experiment.json"
+    cmd = (f"benchmarks/hil_experiment.py --only {run_id} --json benchmarks/hil_experiment.json"
+           + (f" --rt-priority {meta['rt_priority']}" if meta.get("rt_priority") else ""))
     return dict(id=run_id, scenario=name, where=where, command=cmd, cycle=scn.cycle,
                 duration_s=float(rep["hil"]["duration_s"]), window_s=duration_s, realtime_factor=rtf,
                 plant_step_s=scn.plant.step_s, sample_s=scn.command_period_s, bus=rep["run"]["bus"],
@@ -209,6 +220,9 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true",
                     help="do not run: re-read the numbers of runs already recorded in runs/hil_experiment/")
     ap.add_argument("--vm-timeout", type=int, default=1500, help="time budget of one VM run (s)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="btms hil --rt-priority N on the host runs: the plant under SCHED_FIFO N, the ECU at "
+                         "N-1 (the VM runs always use the guest's, as make demo: btms_hil.demo.GUEST_RT_PRIORITY)")
     args = ap.parse_args(argv)
     ids = args.only or list(RUNS_PLAN)
     data = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
@@ -219,7 +233,7 @@ def main(argv=None) -> int:
     for run_id in ids:
         try:
             if not args.reuse:
-                record(run_id, args.vm_timeout)
+                record(run_id, args.vm_timeout, args.rt_priority)
         except RunFailed as exc:
             print(f"hil_experiment: {exc}", file=sys.stderr, flush=True)
             failed.append(run_id)

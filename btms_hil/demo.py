@@ -24,6 +24,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "launch_scripts"
 
 
+#: SCHED_FIFO of the plant inside the throw-away guest (its ECU at one less; the guest runs as
+#: root): plant, ECU, recorder and launcher share its one vCPU, and without it the ECU's solve
+#: and the recorder delay plant steps whenever the host leaves the guest less than a whole core
+GUEST_RT_PRIORITY = 20
+
+
 def _run(cmd: list[str]) -> int:
     return subprocess.call(cmd, cwd=ROOT)
 
@@ -71,7 +77,8 @@ def main(argv=None) -> int:
         if rc == 0:
             # record inside the VM (python there is ~20x slower), write the report here
             rc = _run([str(SCRIPTS / "vcan-vm"), "--timeout", "900", "--", str(SCRIPTS / "run-hil"),
-                       args.scenario, "--out", str(out), "--force", "--no-report"])
+                       args.scenario, "--out", str(out), "--force", "--no-report",
+                       "--rt-priority", str(GUEST_RT_PRIORITY)])
             if rc == 0:
                 rc = _run(hil + ["--report-only"])
         else:
