@@ -30,6 +30,7 @@ HIL_RESULTS = HERE / "hil_results.json"
 NETNS_RESULTS = HERE / "netns_results.json"
 EXPERIMENT_RESULTS = HERE / "hil_experiment.json"
 PLANT_RESULTS = HERE / "plant_results.json"
+REALTIME_RESULTS = HERE / "realtime_results.json"
 BENCH_README = HERE / "README.md"
 MAIN_README = ROOT / "README.md"
 
@@ -414,7 +415,8 @@ def block_hil_experiment(exp) -> str:
         span = f"{r['cycle']}, {r['duration_s']:.0f} s" + (" (window)" if r.get("window_s") else "")
         qemu = r.get("qemu_running", 0)         # counted before and after our own VM: other VMs
         load = f"{r['load_start'][0]:.1f} → {r['load_end'][0]:.1f}" + (f", {qemu} other VM" if qemu > 0 else "")
-        rows1.append([f"`{r['id']}`", _WHERE[r["where"]], span,
+        where = _WHERE[r["where"]] + (f", SCHED_FIFO {r['rt_priority']}" if r.get("rt_priority") else "")
+        rows1.append([f"`{r['id']}`", where, span,
                       f"{r['realtime_factor']:g}×, {r['plant_step_s'] * 1e3:g} ms",
                       f"{h['peak_temp_c']:.2f} / {m['peak_temp_c']:.2f}", f"{c['max_abs_temp_diff_k']:.1e}",
                       f"{h['fan_effort_m2ps']:.4g} / {m['fan_effort_m2ps']:.4g}"])
@@ -496,6 +498,64 @@ def rendered_plant(text: str, d) -> str:
     return replace_block(text, "plant", block_plant(d), str(BENCH_README))
 
 
+# ------------------------------------------------------------------ does the plant keep real time (bench_realtime.py)
+#: issue 21's targets: overruns alone (load <= 1) and with the burners and SCHED_FIFO
+REALTIME_TARGETS = {0: "0", 2: "≤ 0.1 %"}
+
+
+def _floor_text(f) -> str:
+    if not f["measured"]:
+        return f"not measured ({f['why']})"
+    return (f"{f['later_than_period']} of {f['wakeups']} wake-ups later than {f['period_s'] * 1e3:g} ms, max "
+            f"{f['max_us'] / 1e3:.2f} ms (load {f['load'][0]:.1f})")
+
+
+def block_realtime(d, exp) -> str:
+    """README.md's table: the plant's overruns at 1 kHz and at 10x, alone and beside CPU burners,
+    with the machine's own wake-up floor (cyclictest) and the HIL experiment's 100x and VM rows."""
+    if not d:
+        return "(not measured yet: run benchmarks/bench_realtime.py --json benchmarks/realtime_results.json)"
+    floor = {f["burners"]: f for f in d["floor"]}
+    head = ["case", "plant step, real time", "span", "SCHED_FIFO, burners", "load avg, start → end",
+            "plant steps overran", "target", "lateness p99 / max [ms]", "ECU samples without measurements",
+            "bus log", "the machine's floor (cyclictest, same period and CPU)"]
+    rows = []
+    for c in d["cases"]:
+        share = 100 * c["plant_overruns"] / max(c["plant_steps"], 1)
+        span = "whole UDDS" if not c["window_s"] else f"{c['plant_time_s']:.0f} s of UDDS"
+        target = REALTIME_TARGETS.get(c["burners"], "-") if (c["burners"] == 0 or c["rt_priority"]) else "-"
+        rows.append([f"`{c['id']}`", f"{c['plant_step_s'] * 1e3:g} ms, {c['realtime_factor']:g}×", span,
+                     f"{c['rt_priority'] or 'off'}, {c['burners']}",
+                     f"{c['load'][0]:.1f} → {c['load_end'][0]:.1f}",
+                     f"{c['plant_overruns']} of {c['plant_steps']} ({share:.3f} %)", target,
+                     f"{c['lateness_p99_ms']:.2f} / {c['lateness_max_ms']:.2f}",
+                     str(c["samples_without_measurements"]), "valid" if c["bus_log_ok"] else "not valid",
+                     _floor_text(floor[c["burners"]]) if c["burners"] in floor else "-"])
+    for r in (exp or {}).get("runs", []):
+        if r["id"] not in ("host_calgary_vancouver", "vm_us06"):
+            continue
+        h = r["hil"]
+        share = 100 * h["plant_overruns"] / max(h["plant_steps"], 1)
+        target = "≤ 1 %" if r["where"] == "vm" else "bus log valid, 0 samples without measurements"
+        rows.append([f"`{r['id']}` (hil-experiment table)",
+                     f"{r['plant_step_s'] * 1e3:g} ms, {r['realtime_factor']:g}×", f"whole {r['cycle']}",
+                     f"{r.get('rt_priority') or 'off'}, 0", f"{r['load_start'][0]:.1f} → {r['load_end'][0]:.1f}",
+                     f"{h['plant_overruns']} of {h['plant_steps']} ({share:.3f} %)", target,
+                     f"{h['lateness_p99_ms']:.2f} / -", str(h.get("meas_invalid_steps", "-")),
+                     "valid" if r["bus_log_ok"] else f"not valid ({len(r['bus_log_problems'])} problems)", "-"])
+    text = (f"`{d['command']}`, {d['started']}, commit {d['host'].get('commit')}, {d['host']['cpus']} CPUs, "
+            f"kernel {d['host']['kernel']}; an overrun is a plant step finished more than one step after its "
+            f"deadline (plant_sim/node.py). A wake-up of the machine's own C reference loop later than the "
+            f"period is a step no software can finish in time here, so where the floor column is not 0 the "
+            f"target 0 cannot be reached on this machine.")
+    return "\n".join(_table(head, rows)) + "\n\n" + wrap(text)
+
+
+def rendered_realtime(text: str, d, exp) -> str:
+    """README.md with its ``realtime`` block rendered from ``d`` (and the experiment's rows)."""
+    return replace_block(text, "realtime", block_realtime(d, exp), str(MAIN_README))
+
+
 def load_json(path: Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -507,6 +567,7 @@ def main(argv=None) -> int:
     ap.add_argument("--netns", type=Path, default=NETNS_RESULTS)
     ap.add_argument("--experiment", type=Path, default=EXPERIMENT_RESULTS)
     ap.add_argument("--plant", type=Path, default=PLANT_RESULTS)
+    ap.add_argument("--realtime", type=Path, default=REALTIME_RESULTS)
     ap.add_argument("--check", action="store_true", help="exit 1 if a README is not what the JSON renders")
     args = ap.parse_args(argv)
     bench = load_json(args.results)
@@ -515,6 +576,7 @@ def main(argv=None) -> int:
     drift = []
     texts = rendered(bench, load_json(args.hil), load_json(args.netns))
     texts[MAIN_README] = rendered_experiment(texts[MAIN_README], load_json(args.experiment))
+    texts[MAIN_README] = rendered_realtime(texts[MAIN_README], load_json(args.realtime), load_json(args.experiment))
     texts[BENCH_README] = rendered_plant(texts[BENCH_README], load_json(args.plant))
     for path, text in texts.items():
         if path.read_text() != text:
