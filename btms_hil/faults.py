@@ -48,7 +48,7 @@ from typing import ClassVar
 import can
 
 from btms_schema import ConfigError, from_mapping, join_key, spec
-from dbc import Packer, load_database
+from dbc import Packer, load_database, message_group
 from dbc.node_runtime import CsvRows
 
 DIRECTIONS = ("both", "to_ecu", "to_plant")
@@ -258,9 +258,8 @@ class TruncateFault(_FrameFault, kind="truncate"):
 class StuckFault(_Fault, kind="stuck"):
     """Each frame of ``message`` replaced by its last frame before the fault (byte-exact)."""
 
-    FREEZABLE: ClassVar[frozenset] = frozenset({"PLANT_MEASUREMENTS", "PLANT_STATUS", "PLANT_BATTERY",
-                                                "ECU_FAN_COMMAND", "TRIP_PREVIEW", "TRIP_HORIZON",
-                                                "PLANT_DIAG", "ECU_STATUS", "ECU_DIAG"})
+    #: the DBC's ``freezable`` group (BtmsGroups): a new message is freezable by its DBC line alone
+    FREEZABLE: ClassVar[frozenset] = frozenset(message_group("freezable"))
 
     message: str = spec("PLANT_MEASUREMENTS")
 

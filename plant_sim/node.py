@@ -236,7 +236,8 @@ class PlantNode:
             return dict(PlantTime=c(name, "PlantTime", t_s),
                         FanVelocityApplied=c(name, "FanVelocityApplied", applied[0]),
                         SafeFanActive=int(flags[0]), CmdTimeoutActive=int(flags[1]))
-        raise AssertionError(name)
+        raise NotImplementedError(f"{name}: the DBC gives the plant this message but PlantNode._frame "
+                                  f"builds no frame for it (plant_sim/node.py)")
 
     def _message(self, name: str, signals: dict) -> can.Message:
         return can.Message(arbitration_id=self._ids[name], is_extended_id=False,

@@ -11,13 +11,26 @@ from __future__ import annotations
 
 import math
 
-#: frames the plant sends, in the order they go out within one step (STATUS last)
-SEND_ORDER = ("PLANT_MEASUREMENTS", "PLANT_BATTERY", "TRIP_PREVIEW", "TRIP_HORIZON", "PLANT_DIAG",
-              "PLANT_STATUS")
-#: steps before its period's boundary each frame goes out on: STATUS on the boundary, the
-#: measurements right before it (one step old at the ECU's sample)
-STAGGER_LEAD = {"PLANT_STATUS": 0, "PLANT_MEASUREMENTS": 1, "PLANT_BATTERY": 2, "TRIP_PREVIEW": 3,
-                "TRIP_HORIZON": 4, "PLANT_DIAG": 5}
+from dbc import message_names
+
+#: the frames whose place in the period is chosen (docs/contract.md): PLANT_STATUS on the boundary,
+#: the measurements right before it (one step old at the ECU's sample), then the trip frames and DIAG
+PLACED = ("PLANT_STATUS", "PLANT_MEASUREMENTS", "PLANT_BATTERY", "TRIP_PREVIEW", "TRIP_HORIZON", "PLANT_DIAG")
+
+
+def stagger_lead(plant_messages) -> dict[str, int]:
+    """Steps before its period's boundary each frame goes out on: PLACED's order, then every other
+    frame the DBC gives the plant one step earlier each, in DBC order (so a new plant message
+    needs no line here: the DBC and its frame in plant_sim/node.py)."""
+    names = list(plant_messages)
+    order = [n for n in PLACED if n in names] + [n for n in names if n not in PLACED]
+    return {n: i for i, n in enumerate(order)}
+
+
+#: steps before its period's boundary each frame the DBC gives the plant goes out on
+STAGGER_LEAD = stagger_lead(message_names(sender="PLANT"))
+#: the plant's frames in the order they go out within one step: earliest placed first, STATUS last
+SEND_ORDER = tuple(sorted(STAGGER_LEAD, key=lambda n: (n == "PLANT_STATUS", STAGGER_LEAD[n])))
 
 
 class FrameSchedule:
