@@ -81,6 +81,7 @@ from .trip_info import TripInfo
 
 COMMAND = "ECU_FAN_COMMAND"
 ROW_MESSAGE = "PLANT_MEASUREMENTS"          # one CSV row per cycle of this frame
+HEAT = "PLANT_HEAT"                         # needs the plant's energy counters (PhevPlant's)
 #: frames that carry nothing of the step's command: packed in the previous step's slack
 PREPARED = ("PLANT_MEASUREMENTS", "TRIP_PREVIEW", "TRIP_HORIZON")
 _COUNT_MAX = 65535
@@ -159,14 +160,17 @@ class PlantNode:
         self.step_s = float(cfg.step_s)
         self._step_us = round(self.step_s * 1e6)
         self._cycles_us = {}
-        for name in SEND_ORDER:
+        # the frames this plant sends: every plant message of the DBC, PLANT_HEAT where the plant keeps
+        # its heat balance (the EV and FMU plants have no energy counters)
+        self._sends = tuple(n for n in SEND_ORDER if n != HEAT or hasattr(plant, "joule_energy_j"))
+        for name in self._sends:
             cyc_us = round(cycle_time_s(name, self.db) * 1e6)
             if cyc_us % self._step_us:
                 raise ConfigError(f"plant.step_s = {self.step_s:g} s must divide the {name} cycle "
                                   f"time {cyc_us / 1e6:g} s (the plant sends frames on its steps); "
                                   f"allowed e.g. 0.001, 0.005, 0.01, 0.02, 0.025, 0.05, 0.1")
             self._cycles_us[name] = cyc_us
-        self._schedule = FrameSchedule(self._step_us, self._cycles_us, SEND_ORDER)
+        self._schedule = FrameSchedule(self._step_us, self._cycles_us, self._sends)
         self.command_cycle_s = float(command_cycle_s or cycle_time_s(COMMAND, self.db))
         ecu_cycles = command_period_cycle_times(self.command_cycle_s, receiver="PLANT", db=self.db)
         self.monitor = MessageMonitor("PLANT", self.db, realtime_factor=self.rtf, cycle_times_s=ecu_cycles,
@@ -186,6 +190,7 @@ class PlantNode:
                                echo=echo_events)
         self._t0 = clock()
         self._ranges = {}
+        self._heat_last = None                       # (plant time, energies) of the last PLANT_HEAT
         self._trip_setup()
         self.trace = stage_trace(TRACE_COLUMNS)      # None unless BTMS_STAGE_TRACE=1 (benchmarks)
         self._pack_s = 0.0
@@ -229,6 +234,9 @@ class PlantNode:
                         TemperingPowerApplied=c(name, "TemperingPowerApplied", applied[1]))
         if name in TRIP_MESSAGES:
             return self._trip.signals(name, t_s)
+        if name == HEAT:
+            gen, rej = self._heat_flows(t_s)
+            return dict(HeatGenerated=c(name, "HeatGenerated", gen), HeatRejected=c(name, "HeatRejected", rej))
         if name == "PLANT_DIAG":
             return dict(CmdRejectCount=min(diag[0], _COUNT_MAX), PlantOverruns=min(diag[1], _COUNT_MAX),
                         StepJitterMax=c(name, "StepJitterMax", diag[2]))
@@ -238,6 +246,16 @@ class PlantNode:
                         SafeFanActive=int(flags[0]), CmdTimeoutActive=int(flags[1]))
         raise NotImplementedError(f"{name}: the DBC gives the plant this message but PlantNode._frame "
                                   f"builds no frame for it (plant_sim/node.py)")
+
+    def _heat_flows(self, t_s: float) -> tuple[float, float]:
+        """(generated, rejected) heat in W: the means since PLANT_HEAT's previous frame, from the
+        increase of the plant's energy counters over the plant time between (0 in the first)."""
+        p = self.plant
+        energy = (p.joule_energy_j, p.transferred_energy_j)
+        t0, e0 = self._heat_last or (t_s, energy)
+        self._heat_last = (t_s, energy)
+        dt = t_s - t0
+        return ((energy[0] - e0[0]) / dt, (energy[1] - e0[1]) / dt) if dt > 0 else (0.0, 0.0)
 
     def _message(self, name: str, signals: dict) -> can.Message:
         return can.Message(arbitration_id=self._ids[name], is_extended_id=False,
@@ -276,7 +294,7 @@ class PlantNode:
         stop = stop_event or threading.Event()
         # no receive thread: the loop reads its frames at each step (_receive)
         self._listener = self.monitor if self.verifier is None else _Authenticated(self)
-        self._ids = {n: self.db.get_message_by_name(n).frame_id for n in SEND_ORDER}
+        self._ids = {n: self.db.get_message_by_name(n).frame_id for n in self._sends}
         self._prepared: dict[str, can.Message] = {}
         run_loop(self, lambda writer: self._loop_in_range(stop, writer), self.out_dir and self.out_dir / "plant.csv",
                  CSV_COLUMNS)

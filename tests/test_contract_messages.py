@@ -7,11 +7,12 @@ from __future__ import annotations
 import uuid
 
 import can
+import numpy as np
 import pytest
 
 from btms_hil.faults import parse_faults
 from btms_schema.scenario import scenario_from_mapping
-from dbc import MessageMonitor, cycle_time_s, message_group, message_names
+from dbc import MessageMonitor, cycle_time_s, load_database, message_group, message_names
 from plant_sim.node import build_node
 from plant_sim.schedule import SEND_ORDER, STAGGER_LEAD, FrameSchedule
 
@@ -30,9 +31,10 @@ class _Clock:
         self.t += dt
 
 
-def _run_plant(duration_s: float, step_s: float):
+def _run_plant(duration_s: float, step_s: float, **plant):
+    """The plant node alone on a virtual bus for a US06 start: (node, stats, the frames it sent)."""
     scn = scenario_from_mapping({"name": "contract", "cycle": "us06", "duration_s": duration_s,
-                                 "plant": {"step_s": step_s, "initial_temp_c": 30.0}}, "test")
+                                 "plant": {"step_s": step_s, "initial_temp_c": 30.0, **plant}}, "test")
     ch = f"contract-{uuid.uuid4().hex[:8]}"
     bus, tap = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     clock = _Clock()
@@ -63,8 +65,8 @@ def test_the_schedule_holds_every_plant_message_of_the_dbc():
 
 
 def test_the_plant_node_sends_every_plant_message_and_the_receiver_accepts_them():
-    duration_s = 3.0
-    node, stats, frames = _run_plant(duration_s, 0.01)
+    node, stats, frames = _run_plant(3.0, 0.01)
+    duration_s = node.n_steps * node.step_s            # the cycle truncated to 3 s: its 1 Hz samples 0..3
     assert stats.finished and set(stats.frames_sent) == set(PLANT)
     for n in PLANT:       # one frame per cycle (staggered: the last may fall after the end) + the start-up burst's
         assert duration_s / cycle_time_s(n) <= stats.frames_sent[n] <= duration_s / cycle_time_s(n) + 1, n
@@ -79,3 +81,63 @@ def test_the_plant_node_sends_every_plant_message_and_the_receiver_accepts_them(
 def test_every_freezable_message_can_be_frozen(name):
     (fault,) = parse_faults([{"kind": "stuck", "message": name}], "t")
     assert fault.message == name
+
+
+# ------------------------------------------------------------------ PLANT_HEAT, a message added so
+
+def _heat_record(duration_s: float, **plant):
+    """Each PLANT_HEAT frame as (PlantTime, ModuleTemp, HeatGenerated, HeatRejected) with the
+    measurement and status sent on its step: at the 100 ms plant step every frame of a period
+    shares the one step, MEASUREMENTS first and STATUS last (docs/contract.md)."""
+    node, _, frames = _run_plant(duration_s, 0.1, **plant)
+    by_id = {m.frame_id: m for m in load_database().messages}
+    rows, temp, pending = [], None, None
+    for msg in frames:
+        m = by_id[msg.arbitration_id]
+        v = m.decode(bytes(msg.data), decode_choices=False)
+        if m.name == "PLANT_MEASUREMENTS":
+            temp = v["ModuleTemp"]
+        elif m.name == "PLANT_HEAT":
+            pending = (temp, v["HeatGenerated"], v["HeatRejected"])
+        elif m.name == "PLANT_STATUS" and pending is not None:
+            rows.append((v["PlantTime"], *pending))
+            pending = None
+    return node, np.array(rows)
+
+
+@pytest.mark.parametrize("kernel", ["python", "auto"])
+def test_plant_heat_closes_the_module_energy_balance(kernel):
+    """The lumped module obeys m c_p dT/dt = Q_gen - Q_tf (thesis eq. 3.7): between two PLANT_HEAT
+    frames the heat capacity times the change of the module temperature equals (HeatGenerated -
+    HeatRejected) times the plant time between them.  The temperature is the plant's own trajectory
+    (its CSV rows, unquantised; the bus's 0.01 K ModuleTemp agrees with it), the heat the frames'
+    0.1 W values: two paths through the model (the exact step of the temperature, the step-start
+    heat flows of the energy counters)."""
+    node, rec = _heat_record(120.0, initial_temp_c=35.0, cabin_temp_c=25.0, kernel=kernel)
+    t, temp, gen, rej = rec.T
+    c = node.plant.thermal.heat_capacity_jpk
+    assert len(t) == round(node.n_steps * node.step_s) + 1 and t[0] == 0.0 and t[1] == pytest.approx(0.4)  # 0, .4, 1.4
+    assert np.allclose(np.diff(t[1:]), 1.0)
+    assert gen[0] == rej[0] == 0.0                              # the first frame: nothing has flowed yet
+    exact = {round(r["time_s"], 6): r["module_temp_c"] for r in node.rows}
+    temp_exact = np.array([exact[round(x, 6)] for x in t])
+    assert np.abs(temp - temp_exact).max() <= 0.0051               # the bus's ModuleTemp: 0.01 K steps
+    dt = np.diff(t)
+    stored = c * np.diff(temp_exact)                            # J, the plant's temperature
+    carried = (gen[1:] - rej[1:]) * dt                          # J, from PLANT_HEAT
+    tol = 2 * 0.05 * dt + 1e-3 * np.abs(carried)                # each heat signal 0.1 W; the step's method
+    worst = np.max(np.abs(stored - carried) - tol)
+    print(f"[{node.plant.kernel}] C = {c:.1f} J/K; generated mean {gen[1:].mean():.1f} W (max {gen.max():.1f}), "
+          f"rejected mean {rej[1:].mean():.1f} W; stored {stored.sum():.0f} J vs carried {carried.sum():.0f} J; "
+          f"worst window {worst:+.2f} J beyond its tolerance")
+    assert worst <= 0.0
+    # the physics the frames show: US06 heats the cells, a module above the cabin air gives it heat
+    assert gen[1:].mean() > 1.0 and np.all(gen >= 0.0) and np.all(rej[1:] > 0.0)
+    sig = load_database().get_message_by_name("PLANT_HEAT").get_signal_by_name    # never saturated
+    assert gen.max() < sig("HeatGenerated").maximum
+    assert sig("HeatRejected").minimum < rej.min() and rej.max() < sig("HeatRejected").maximum
+
+
+def test_plant_heat_is_negative_when_the_air_heats_the_module():
+    _, rec = _heat_record(20.0, initial_temp_c=10.0, cabin_temp_c=40.0, kernel="python")
+    assert len(rec) > 20 and np.all(rec[1:, 3] < 0.0)
