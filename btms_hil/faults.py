@@ -10,6 +10,7 @@ A scenario lists them under ``faults:``::
       - {kind: bit_error, probability: 0.05, start_s: 10, end_s: 110, seed: 3}
       - {kind: truncate, dlc: 4, messages: [PLANT_DIAG]}
       - {kind: stuck, message: PLANT_MEASUREMENTS, start_s: 30, end_s: 40}
+      - {kind: counter_freeze, messages: [PLANT_MEASUREMENTS], start_s: 30, end_s: 40}
       - {kind: sensor, signal: ModuleTemp, offset: 3.0, drift_per_s: 0.01, noise_std: 0.2}
       - {kind: babble, rate_hz: 700, side: ecu, start_s: 40, end_s: 70}
       - {kind: spoof, fan_velocity_mps: 0, start_s: 40, end_s: 70}
@@ -21,6 +22,8 @@ forwards); ``end_s`` 0 means the end of the run.  ``direction``: ``to_ecu`` (pla
 Signal faults re-pack PLANT_MEASUREMENTS with the contract's codec (``dbc.Packer`` with the
 frame's own counter), so CRC and counter stay valid: only plausibility can catch them.
 Each kind is one class below (how to add one: docs/faults.md).
+``counter_freeze`` keeps a sender's data but stops its rolling counter (CRC recomputed): fresh data
+under an old counter is the contract's sequence conflict, unchanged data a repeat that times out.
 ``babble`` sends random frames (random 11-bit ID, DLC and data, like ``cangen -g 1``) on one
 side; ``spoof`` sends an ECU_FAN_COMMAND with a valid CRC and the counter continuing the
 ECU's, half a command period after each genuine one (a node without the SecOC key);
@@ -48,7 +51,7 @@ from typing import ClassVar
 import can
 
 from btms_schema import ConfigError, from_mapping, join_key, spec
-from dbc import Packer, load_database, message_group
+from dbc import Packer, e2e_crc, load_database, message_group, message_names
 from dbc.node_runtime import CsvRows
 
 DIRECTIONS = ("both", "to_ecu", "to_plant")
@@ -252,6 +255,44 @@ class TruncateFault(_FrameFault, kind="truncate"):
         if p.frames and len(p.frames[0].data) > self.dlc and slot.rng.random() < self.probability:
             p.frames = [_with_data(fr, bytes(fr.data[:self.dlc])) for fr in p.frames]
             slot.record(p.direction, p.name, "truncate", f"dlc {self.dlc}")
+
+
+#: the rolling counter is bits 52-55 of every control frame (the high nibble of byte 6), the CRC byte 7
+_COUNTER_BYTE = 6
+
+
+@dataclass(frozen=True)
+class CounterFreezeFault(_FrameFault, kind="counter_freeze"):
+    """A sender whose rolling counter stops (a task that sends fresh data but no longer counts): each
+    frame of the fault's messages keeps its data and carries the counter of that message's last frame
+    before the fault, its CRC recomputed, so only the counter can tell.  The receiver sees the same
+    counter with other data, the contract's sequence conflict: the message is held invalid while the
+    fault lasts (the ECU degrades on a measurement, the plant applies its safe fan on the command);
+    unchanged data is REPEATED and the message times out."""
+
+    CONTROL: ClassVar[frozenset] = frozenset(message_names())      # the frames with a counter
+
+    def check_messages(self, names: set[str], where: str) -> None:
+        super().check_messages(names, where)
+        for m in self.messages:
+            if m not in self.CONTROL:
+                raise ConfigError(f"{where}.messages: {m} is a transport frame, it has no counter "
+                                  f"(allowed: {', '.join(sorted(self.CONTROL))})")
+
+    def idle(self, slot: Slot, p: FramePass) -> None:
+        if p.name in self.CONTROL and len(p.msg.data) == 8:
+            slot.state[p.msg.arbitration_id] = p.msg.data[_COUNTER_BYTE] >> 4    # its last counter
+
+    def hit(self, slot: Slot, p: FramePass) -> None:
+        if p.name not in self.CONTROL or not p.frames or len(p.frames[0].data) != 8:
+            return
+        arb = p.msg.arbitration_id
+        frozen = slot.state.setdefault(arb, p.frames[0].data[_COUNTER_BYTE] >> 4)
+        data = bytearray(p.frames[0].data)
+        data[_COUNTER_BYTE] = (data[_COUNTER_BYTE] & 0x0F) | frozen << 4
+        data[7] = e2e_crc(arb, data)
+        p.frames = [_with_data(fr, bytes(data)) for fr in p.frames]
+        slot.record(p.direction, p.name, "counter_freeze", f"counter {frozen}")
 
 
 @dataclass(frozen=True)
