@@ -76,6 +76,8 @@ def main(argv=None, prog: str = "btms identify-load") -> int:
     check_writable(out)
     fit_cycles = [c for c in args.fit.split(",") if c]
     val_cycles = [c for c in args.validate.split(",") if c]
+    if not fit_cycles:
+        raise ConfigError("--fit: no cycle given (allowed: comma-separated cycle names or CSV paths)")
     overlap = sorted(set(fit_cycles) & set(val_cycles))
     if overlap:
         raise ConfigError(f"--validate: {overlap} are also fitted (allowed: cycles not in --fit)")

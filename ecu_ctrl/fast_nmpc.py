@@ -730,7 +730,9 @@ def _make_kernel(prob: _Problem, backend: str | None):
         return CKernel(prob)
     except (ImportError, OSError) as exc:
         if backend == "c":
-            raise RuntimeError(f"FastNmpc backend 'c' is unavailable: {exc}") from exc
+            first = (str(exc).splitlines() or [type(exc).__name__])[0]      # one line: not the compiler's log
+            raise ConfigError(f"controller.backend: FastNmpc backend 'c' is unavailable: {first} "
+                              f"(allowed: auto, python)") from exc
         import warnings
         warnings.warn(f"FastNmpc: compiled kernel unavailable ({exc}); using the pure-Python kernel",
                       RuntimeWarning, stacklevel=3)

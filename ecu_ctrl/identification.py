@@ -69,6 +69,9 @@ class Recording:
             raise ConfigError("recording time_s must be strictly increasing")
         if np.any(self.velocity_mps < 0):
             raise ConfigError("recording velocity_mps must be >= 0 (0 = fan off)")
+        if np.any(self.module_temp_c == 0.0):      # else relative_error_pct's ValueError, a traceback
+            raise ConfigError("recording module_temp_c reads exactly 0 degC at some sample: eq. 3.22's "
+                              "relative error divides by the temperature in degC (allowed: nonzero temperatures)")
         if self.segment is not None:
             seg = np.asarray(self.segment).ravel()
             if seg.size != n or np.any(np.diff(seg) < 0):

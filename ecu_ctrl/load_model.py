@@ -186,8 +186,8 @@ def fit_load_model(speed_mps, accel_mps2, grade, current_a, *, ocv_v: float = 3.
     x = features(speed_mps, accel_mps2, grade)
     i = np.asarray(current_a, dtype=float).ravel()
     if x.shape[0] != i.size or i.size < 2 * N_FEATURES + 1:
-        raise ValueError(f"load-model fit: {i.size} samples for {x.shape[0]} feature rows "
-                         f"(needs equal lengths and >= {2 * N_FEATURES + 1})")
+        raise ConfigError(f"load-model fit: {i.size} samples for {x.shape[0]} feature rows (allowed: "
+                          f"equal lengths, >= {2 * N_FEATURES + 1} samples: a fit cycle of that many seconds)")
     ok = np.all(np.isfinite(x), axis=1) & np.isfinite(i)
     x_all, i_all = x[ok], i[ok]
     i_lo, i_hi = float(i_all.min()), float(i_all.max())

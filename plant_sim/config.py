@@ -3,6 +3,7 @@ drive cycle the plant runs.  Only this package parses them (btms_schema.scenario
 top-level keys)."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 from btms_schema import ConfigError, from_mapping, spec
@@ -21,6 +22,18 @@ ROLES = INPUT_ROLES + OUTPUT_ROLES + PARAMETER_ROLES
 DEFAULT_MAP = {"fan_velocity_mps": "fan_velocity_mps", "inlet_temp_c": "inlet_temp_c",
                "module_temp_c": "module_temp_c", "soc": "soc", "initial_temp_c": "initial_temp_c",
                "initial_soc": "initial_soc", "resistance_factor": "resistance_factor"}
+
+
+KERNELS = ("auto", "c", "python")
+
+
+def plant_kernel_choice(cfg_kernel: str) -> str:
+    """``$BTMS_PLANT_KERNEL`` (auto | c | python) overrides the scenario's ``plant.kernel``, so a run
+    can be forced onto the Python reference without editing its scenario."""
+    choice = os.environ.get("BTMS_PLANT_KERNEL") or cfg_kernel
+    if choice not in KERNELS:
+        raise ConfigError(f"$BTMS_PLANT_KERNEL: {choice[:20]!r} is not allowed (allowed: {', '.join(KERNELS)})")
+    return choice
 
 
 def check_fmu_config(cfg: "PlantConfig") -> None:
@@ -62,7 +75,8 @@ class PlantConfig:
                                "stand-in (plant_sim.params.PRIUS_PHV_POWERTRAINS)")
 
     tempering_mode: str = spec("heating", choices=("heating", "cooling"), doc="EV tempering circuit mode")
-    tempering_max_w: float = spec(5000.0, range=(0.0, 20000.0), doc="EV tempering actuator limit")
+    tempering_max_w: float = spec(5000.0, range=(0.0, 20000.0), open_range=(True, False),
+                                  doc="EV tempering actuator limit")
     resistance_factor: float = spec(1.0, range=(0.5, 4.0),
                                     doc="cell resistance multiplier (2.0 = end of life by the power-fade criterion)")
     kernel: str = spec("auto", choices=("auto", "c", "python"),
@@ -85,6 +99,10 @@ class PlantConfig:
         if self.model != "ev" and not 0.2 <= self.initial_soc <= 0.9:
             raise ConfigError(f"initial_soc: {self.initial_soc} is out of range for the Prius Plug-in "
                               f"(allowed: 0.2 .. 0.9, the powertrain's SOC window)")
+        kernel = plant_kernel_choice(self.kernel)          # the environment's override checked here too
+        if kernel == "c" and self.model == "autonomie":
+            raise ConfigError(f"kernel: 'c' covers the high_fidelity model only (model is autonomie"
+                              f"{'' if kernel == self.kernel else ', by $BTMS_PLANT_KERNEL'}; allowed: auto, python)")
         if self.safe_fan_mps > self.fan_max_mps:
             raise ConfigError(f"safe_fan_mps: {self.safe_fan_mps} exceeds fan_max_mps = {self.fan_max_mps} "
                               f"(allowed: <= fan_max_mps)")

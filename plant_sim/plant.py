@@ -17,13 +17,14 @@ profile drives the RAV4 EV pack model (eq. 3.33 adds the tempering power).
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .config import PlantConfig
+from btms_schema import ConfigError
+
+from .config import PlantConfig, plant_kernel_choice
 from .drive_cycles import DriveCycle
 from .electrical import CellElectricalModel
 from .ev import EvPlant, ev_traction_power_w
@@ -49,18 +50,6 @@ class TripProfile:
         data = np.column_stack([self.time_s, self.current_a, self.traction_power_w])
         np.savetxt(path, data, delimiter=",", header="time_s,current_a,traction_power_w",
                    comments="", fmt="%.17g")   # full precision: MIL and the HIL's ECU use the same numbers
-
-
-KERNELS = ("auto", "c", "python")
-
-
-def plant_kernel_choice(cfg_kernel: str) -> str:
-    """``$BTMS_PLANT_KERNEL`` (auto | c | python) overrides the scenario's ``plant.kernel``, so a run
-    can be forced onto the Python reference without editing its scenario."""
-    choice = os.environ.get("BTMS_PLANT_KERNEL") or cfg_kernel
-    if choice not in KERNELS:
-        raise ValueError(f"plant kernel {choice!r} (allowed: {', '.join(KERNELS)})")
-    return choice
 
 
 def _zoh_index(time_s: float, n: int) -> int:
@@ -104,7 +93,8 @@ class PhevPlant:
         """The compiled step (plant_sim._plantkernel) for the high-fidelity model; None: Python."""
         if choice == "python" or not isinstance(self.thermal, ModuleThermalModel):
             if choice == "c":
-                raise ValueError(f"plant kernel 'c' covers the high_fidelity model only (model is {self.cfg.model})")
+                raise ConfigError(f"plant.kernel: 'c' covers the high_fidelity model only (model is "
+                                  f"{self.cfg.model}; allowed: auto, python)")
             return None
         try:
             from ._plantkernel import PlantKernel
@@ -112,7 +102,9 @@ class PhevPlant:
             return PlantKernel(self.thermal, self.cell, self._resistance_factor)
         except (ImportError, OSError) as exc:
             if choice == "c":
-                raise RuntimeError(f"plant kernel 'c' is unavailable: {exc}") from exc
+                first = (str(exc).splitlines() or [type(exc).__name__])[0]      # one line: not the compiler's log
+                raise ConfigError(f"plant.kernel: plant kernel 'c' is unavailable: {first} "
+                                  f"(allowed: auto, python)") from exc
             warnings.warn(f"compiled plant kernel unavailable, using the Python model: {exc}", RuntimeWarning,
                           stacklevel=3)
             return None

@@ -180,7 +180,7 @@ def test_without_a_compiler_auto_falls_back_to_python(monkeypatch, tmp_path):
         ctrl = FastNmpc(cfg_of(), PARAMS)
     assert ctrl.backend == "python"
     assert ctrl.solve(30.0, T_IN, UDDS[300:320]).status == SolverStatus.OK
-    with pytest.raises(RuntimeError, match="backend 'c' is unavailable"):
+    with pytest.raises(ConfigError, match="backend 'c' is unavailable"):
         FastNmpc(cfg_of(), PARAMS, backend="c")
 
 

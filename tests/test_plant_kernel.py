@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 from test_fastnmpc_kernel import CC, _libasan, needs_cc, sanitizer_reports
 
+from btms_schema import ConfigError
 from plant_sim.config import PlantConfig
 from plant_sim.drive_cycles import DriveCycle
 from plant_sim.plant import PhevPlant
@@ -107,7 +108,7 @@ def test_env_switch_forces_the_python_reference(monkeypatch):
     assert PhevPlant(PlantConfig(kernel="c"), US06).kernel == "python"
     assert PhevPlant(PlantConfig(model="autonomie"), US06).kernel == "python"
     monkeypatch.setenv("BTMS_PLANT_KERNEL", "fortran")
-    with pytest.raises(ValueError, match="allowed: auto, c, python"):
+    with pytest.raises(ConfigError, match="allowed: auto, c, python"):
         PhevPlant(PlantConfig(), US06)
 
 
@@ -122,7 +123,7 @@ def test_without_a_compiler_auto_falls_back_to_python(monkeypatch, tmp_path):
         plant = PhevPlant(PlantConfig(), US06)
     assert plant.kernel == "python"
     plant.step(0.01, 24.0)
-    with pytest.raises(RuntimeError, match="plant kernel 'c' is unavailable"):
+    with pytest.raises(ConfigError, match="plant kernel 'c' is unavailable"):
         PhevPlant(PlantConfig(kernel="c"), US06)
 
 
