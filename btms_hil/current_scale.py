@@ -44,7 +44,7 @@ MARK = "current_scale"
 
 
 def _peak(parameters: str, cycle: str, policy: str, velocity_mps: float, em: str, k: float) -> float:
-    from .findings import plant_run
+    from .plant_runs import plant_run
 
     r = plant_run(parameters, cycle, policy, velocity_mps=velocity_mps or 24.0, energy_management=em,
                   current_scale=k)

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from btms_schema import BtmsError, ConfigError, RigError
 from btms_schema.paths import outside_run_folder
-from dbc.bus import open_bus
+from dbc.bus import UDP_GROUP, open_bus
 from dbc.buslog import formats_help
 from dbc.node_runtime import EXIT_USAGE, ArgumentParser, add_rt_priority, node_cpus, write_json
 
@@ -49,8 +49,6 @@ from .validity import EXIT_INVALID
 
 __all__ = ["HilResult", "NodeFailed", "UDP_GROUP", "main", "node_scenario_file", "read_csv", "record_hil",
            "report_hil", "run_hil", "trip_prediction"]
-
-UDP_GROUP = "239.74.163.2"        # python-can's DEFAULT_GROUP_IPv4 (--netns)
 
 
 def trip_prediction(scn: Scenario, out_dir: Path) -> Path:

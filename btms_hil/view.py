@@ -37,6 +37,7 @@ import can
 
 from btms_schema import ConfigError, RigError
 from dbc import MessageMonitor, load_database, message_names
+from dbc.bus import UDP_GROUP
 from dbc.node_runtime import EXIT_USAGE, ArgumentParser
 
 #: the only address the view listens on: a bench view is not a network service
@@ -616,8 +617,6 @@ def _netns_reexec(pid: int, argv: list[str], port: int) -> int:
             skip = a == "--netns-pid" and not skip
             continue
         rest.append(a)
-    from .hil import UDP_GROUP
-
     cmd = ["nsenter", "--target", str(pid), "--user", "--net", "--preserve-credentials", "--",
            sys.executable, "-m", "btms_hil.view", *rest, "--interface", "udp_multicast", "--channel", UDP_GROUP,
            "--http-fd", str(sock.fileno())]
@@ -729,8 +728,6 @@ def _live_rig(args):
     scn = _scenario(args)
     rig = scn.rig if scn else RigConfig()
     if inside() and not (args.interface or args.channel or args.scenario):
-        from .hil import UDP_GROUP
-
         rig = replace(rig, interface="udp_multicast", channel=UDP_GROUP)
     if args.interface:
         rig = replace(rig, interface=args.interface)

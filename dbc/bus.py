@@ -24,6 +24,8 @@ from btms_schema.scenario import RigConfig
 EXIT_NO_BUS = 2
 #: exact match of an 11-bit identifier
 STANDARD_ID_MASK = 0x7FF
+#: the udp_multicast group of a rig inside a network namespace (--netns): python-can's DEFAULT_GROUP_IPv4
+UDP_GROUP = "239.74.163.2"
 #: receive buffer requested for a node's socket.  The kernel charges each queued CAN frame
 #: its skb truesize (~0.5-1 kB, not 16 bytes), so Linux's default 208 kB holds only a few
 #: hundred frames; 1 MiB holds >1000, i.e. >1 s of a 700 frames/s flood on the node's own IDs
