@@ -266,7 +266,7 @@ def test_mutated_valid_stream_matches_the_oracle(frames):
     previous = None
     for f in stream:
         ident, data = f.arbitration_id, bytearray(f.data)
-        t = sent[ident] * cycle_s[ident]                # the sender's own clock
+        t = t_own = sent[ident] * cycle_s[ident]        # the sender's own clock
         sent[ident] += 1
         flips = 0
         u = rng.random()
@@ -294,7 +294,7 @@ def test_mutated_valid_stream_matches_the_oracle(frames):
             genuine_rejected += 1
         if r is None:
             accepted_frames.add((ident, bytes(data)))
-        previous = (f.arbitration_id, t, f)
+        previous = (f.arbitration_id, t_own, f)        # not t: a replay's time is another message's clock
     assert min(counts.values()) > 100
     assert undetected_3bit <= stats.binom.ppf(1 - 1e-6, counts["flip"] // 3 + 1, 1 / 256)
     rejects = {r: sum(monitor.rejects(n)[r] for n in monitor.message_names)
