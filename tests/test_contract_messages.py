@@ -19,16 +19,10 @@ from plant_sim.schedule import SEND_ORDER, STAGGER_LEAD, FrameSchedule
 PLANT = message_names(sender="PLANT")
 
 
-class _Clock:
-    """Plant time as the node's clock: the loop runs as fast as it computes, deterministically."""
-
-    t = 0.0
-
-    def __call__(self):
-        return self.t
-
-    def sleep(self, dt):
-        self.t += dt
+def _plant_time_clock():
+    """(clock, sleep) on plant time: the node's loop runs as fast as it computes, deterministically."""
+    now = [0.0]
+    return (lambda: now[0]), (lambda dt: now.__setitem__(0, now[0] + dt))
 
 
 def _run_plant(duration_s: float, step_s: float, **plant):
@@ -37,9 +31,9 @@ def _run_plant(duration_s: float, step_s: float, **plant):
                                  "plant": {"step_s": step_s, "initial_temp_c": 30.0, **plant}}, "test")
     ch = f"contract-{uuid.uuid4().hex[:8]}"
     bus, tap = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    clock = _Clock()
+    clock, sleep = _plant_time_clock()
     try:
-        node = build_node(scn, bus, clock=clock, sleep=clock.sleep, echo_events=False)
+        node = build_node(scn, bus, clock=clock, sleep=sleep, echo_events=False)
         stats = node.run()
         frames = []
         while (msg := tap.recv(timeout=0.0)) is not None:
