@@ -74,6 +74,7 @@ bench-hil-experiment: install vm-setup
 bench-quick: install
 	$(PY) benchmarks/bench_nmpc.py --quick
 	$(PY) benchmarks/bench_plant.py --quick
+	$(PY) benchmarks/bench_realtime.py --quick
 
 clean:
 	rm -rf $(VENV) .cache runs
