@@ -421,6 +421,29 @@ def report(d: dict) -> list[str]:
     return out
 
 
+def run_inside_netns(script: Path, argv, rt_priority: int = 0) -> int | None:
+    """Outside a private network namespace: run ``script`` with the same arguments inside one
+    (btms_hil.netns, as ``btms hil --netns``) and return its exit status (2 where none can be
+    made, or SCHED_FIFO cannot be had in it); inside: None, measure here."""
+    from btms_hil import netns
+
+    if netns.inside():
+        return None
+    why = netns.unavailable() or (rt_priority and netns.rt_priority_problem())
+    if why:
+        print(f"{script.name}: no private network namespace here: {why}", file=sys.stderr)
+        return 2
+    return subprocess.call(netns.netns_argv([sys.executable, str(script.resolve()),
+                                             *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
+
+
+def write_results(path: Path | None, data: dict) -> None:
+    """The benchmark's numbers as strict JSON (the README's blocks are rendered from it)."""
+    if path:
+        path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")
+        print(f"# written to {path}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="500 pings, 30 s of UDDS (seconds, not minutes)")
@@ -438,27 +461,20 @@ def main(argv=None) -> int:
     ap.add_argument("--burners", type=int, default=0, metavar="N",
                     help="N CPU burners (yes > /dev/null) beside the rig for its run (rig only)")
     args = ap.parse_args(argv)
-    from btms_hil import netns
     from dbc.node_runtime import STAGE_TRACE_ENV
 
     if args.stages:
         os.environ[STAGE_TRACE_ENV] = "1"          # inherited by the launcher and its nodes
 
-    if not netns.inside():
-        why = netns.unavailable()
-        if why:
-            print(f"bench_netns: no private network namespace here: {why}", file=sys.stderr)
-            return 2
-        return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
-                                                 *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
+    rc = run_inside_netns(Path(__file__), argv, args.rt_priority)
+    if rc is not None:
+        return rc
     rig_kw = {k: v for k, v in (("step_s", args.step), ("factor", args.factor), ("scenario", args.scenario)) if v}
     rig_kw.update({k: v for k, v in (("rt_priority", args.rt_priority), ("burners", args.burners)) if v})
     data = measure(args.quick, args.rig_only, not args.no_pin, **rig_kw)
     data["command"] = " ".join(["benchmarks/bench_netns.py", *(sys.argv[1:] if argv is None else argv)])
     print("\n".join(report(data)))
-    if args.json:
-        args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")
-        print(f"# written to {args.json}")
+    write_results(args.json, data)
     return 0
 
 

@@ -28,7 +28,6 @@ asserted.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
@@ -156,20 +155,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.window = min(args.window, 20.0)
-    from btms_hil import netns
-
-    if not netns.inside():
-        why = netns.unavailable() or (args.rt_priority and netns.rt_priority_problem())
-        if why:
-            print(f"bench_realtime: {why}", file=sys.stderr)
-            return 2
-        return subprocess.call(netns.netns_argv([sys.executable, str(Path(__file__).resolve()),
-                                                 *(sys.argv[1:] if argv is None else argv)]), cwd=ROOT)
+    rc = bench_netns.run_inside_netns(Path(__file__), argv, args.rt_priority)
+    if rc is not None:
+        return rc
     data = measure(args.quick, args.window, args.rt_priority, args.burners)
     data["command"] = " ".join(["benchmarks/bench_realtime.py", *(sys.argv[1:] if argv is None else argv)])
-    if args.json:
-        args.json.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n")
-        print(f"# written to {args.json}")
+    bench_netns.write_results(args.json, data)
     return 0
 
 
