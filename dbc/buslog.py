@@ -165,7 +165,14 @@ def _require_asammdf(where: str) -> None:
 
 
 class BusLogger(can.Listener):
-    """A python-can writer that stamps every frame with one channel name."""
+    """A python-can writer that stamps every frame with one channel name.
+
+    Frames may come out of time order (a node's :class:`LoggedBus` logs a send stamped at the
+    send, then a frame its socket had received before): one stamped before the log's first frame
+    is written at the measurement start in Vector ASC (``early_frames`` counts them), as
+    python-can's BLF writer does and its ASC writer documents.  Its ASC code instead writes such a
+    frame on the absolute (epoch) time base while the others are relative to the start: read back,
+    one plant.asc frame sat 1.8e9 s away from the rest."""
 
     def __init__(self, path: Path, channel: str | None):
         self.path = path
@@ -175,12 +182,20 @@ class BusLogger(can.Listener):
             # its thread writes one batch of at most this many after stop() and drops the rest:
             # no limit, it still writes every MAX_TIME_BETWEEN_WRITES (5 s) while running
             self.writer.MAX_BUFFER_SIZE_BEFORE_WRITES = 1 << 62
-        self.frames = 0
+        self._asc, self._start = isinstance(self.writer, can.ASCWriter), None
+        self.frames = self.early_frames = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.channel is not None and msg.channel != self.channel:
             msg = copy.copy(msg)            # other listeners of the notifier share the message
             msg.channel = self.channel
+        if self._asc:
+            if self._start is None:
+                self._start = msg.timestamp     # the ASC measurement starts at its first frame
+            elif msg.timestamp < self._start:
+                msg = copy.copy(msg)
+                msg.timestamp = self._start
+                self.early_frames += 1
         self.writer.on_message_received(msg)
         self.frames += 1
 

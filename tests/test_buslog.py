@@ -14,6 +14,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from _shared import budget
 
 from btms_schema import ConfigError
 from dbc.buslog import FORMATS, check_bus_log_path, export_mdf, open_bus_logger
@@ -41,7 +42,7 @@ def run(tmp_path_factory):
     (d / "buslog.yaml").write_text(SCENARIO)
     out = d / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(d / "buslog.yaml"), "--in-process",
-                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+                        "--out", str(out)], capture_output=True, text=True, timeout=budget(300))
     assert r.returncode in (0, 4), r.stderr[-2000:]      # 4: complete but INVALID (a loaded host): the log is whole
     frames = list(can.LogReader(str(out / "bus.log")))
     assert len(frames) > 500
@@ -85,6 +86,25 @@ def test_each_format_round_trips_the_frames(run, tmp_path, suffix):
     # the rig's own report check (hil.write_report) reads every format like the candump log
     src, got = check_log(run[0] / "bus.log", realtime_factor=20.0), check_log(path, realtime_factor=20.0)
     assert got.frames == src.frames and got.ok == src.ok and got.problems() == src.problems()
+
+
+def test_asc_keeps_a_frame_stamped_before_the_first_on_the_logs_time_base(tmp_path):
+    """A node's log gets frames out of time order (its send stamped at the send, then a frame its
+    socket received just before): in ASC every frame reads back on one time base, one earlier than
+    the log's first at the start (python-can's ASC writer put it on the epoch base: a plant.asc
+    read back once spanned 1.8e9 s), the later ones at their offsets."""
+    t0 = 1_797_000_000.0                                     # a wall-clock time stamp (Dec 2026)
+    stamps = [t0, t0 - 0.002, t0 + 0.25, t0 + 0.5]
+    path = tmp_path / "node.asc"
+    with open_bus_logger(path, "vcan0") as log:
+        for k, t in enumerate(stamps):
+            log.on_message_received(can.Message(timestamp=t, arbitration_id=0x100 + k, data=[k] * 8,
+                                                is_extended_id=False, channel="vcan0"))
+    assert log.frames == 4 and log.early_frames == 1
+    back = list(can.LogReader(str(path)))
+    assert [m.arbitration_id for m in back] == [0x100, 0x101, 0x102, 0x103]
+    got = np.array([m.timestamp for m in back])
+    np.testing.assert_allclose(got - got[0], [0.0, 0.0, 0.25, 0.5], atol=1e-6)
 
 
 def test_mf4_needs_the_channel_stamp(run, tmp_path):
