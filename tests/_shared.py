@@ -1,12 +1,16 @@
 """Helpers more than one test file uses (fixtures wrapping them are in conftest.py).
 
 ``slowdown()`` is this machine's speed now against the idle 2-core machine the budgets were set
-on: waits, subprocess timeouts and the VM's time budget are multiplied by it (``budget(s)``), so a
-busy laptop or the ~20x slower VM guest gets proportionally longer, never a fixed wall-clock bet.
+on: every wait, subprocess timeout, real-time factor and the VM's time budget is derived from it
+(``budget(s)``, ``wait_until``, ``scaled_realtime_factor``), so a busy laptop, ``make test`` beside
+two CPU burners or the ~20x slower VM guest gets proportionally longer, never a fixed wall-clock bet.
+It is read at each use: the run queue per CPU is one system call; the calibration loop is timed
+at a process's first use and again at a test's set-up when older than CALIBRATION_TTL_S
+(conftest.py; never inside a test's body, where it would compete with a running rig), so load that
+starts after the session did is seen too.
 """
 from __future__ import annotations
 
-import functools
 import os
 import subprocess
 import sys
@@ -19,6 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: wall seconds of _workload() on the idle reference machine (2-core x86, CPython 3.11+), best of 5
 REFERENCE_S = 0.018
+#: seconds a calibration stays current: re-timed (~0.1 s here, ~2 s in the VM guest) when older
+CALIBRATION_TTL_S = 30.0
 
 
 def _workload() -> float:
@@ -29,26 +35,50 @@ def _workload() -> float:
     return time.perf_counter() - t0
 
 
-@functools.cache
+def _calibrate() -> float:
+    """The calibration loop's time against the reference now: the mean of 5 runs (the CPU share
+    this process gets under CFS, integrated over ~0.1 s; a median of single slices can land on a
+    lucky one beside two burners)."""
+    return sum(_workload() for _ in range(5)) / 5 / REFERENCE_S
+
+
+_calibration: tuple[float, float] | None = None      # (monotonic time measured, value)
+
+
+def refresh_calibration(max_age_s: float = CALIBRATION_TTL_S) -> float:
+    """The calibration, timed again if it is older than ``max_age_s`` (or was never timed)."""
+    global _calibration
+    now = time.monotonic()
+    if _calibration is None or now - _calibration[0] > max_age_s:
+        _calibration = (now, _calibrate())
+    return _calibration[1]
+
+
+def load_per_cpu() -> float:
+    """The 1-minute run queue per CPU this process may use (a CPU-bound process runs that many
+    times slower once it is above 1); 0 where the system does not say."""
+    try:
+        return os.getloadavg()[0] / max(len(os.sched_getaffinity(0)), 1)
+    except (OSError, AttributeError):
+        return 0.0
+
+
 def slowdown() -> float:
     """>= 1: how many times slower than the reference this process runs now (BTMS_TEST_SLOWDOWN
-    overrides). The median of 5 short samples (so a lucky slice does not hide the load), and
-    at least the run queue per CPU (load average / CPUs). Measured once per process."""
-    return slowdown_now()
-
-
-def slowdown_now() -> float:
-    """:func:`slowdown` measured again now (~0.1 s here, ~2 s in the VM guest)."""
+    overrides): the larger of the last calibration (:func:`refresh_calibration`; timed here only
+    the first time) and the run queue per CPU (load average / CPUs, read at each call)."""
     env = os.environ.get("BTMS_TEST_SLOWDOWN")
     if env:
         return max(1.0, float(env))
-    samples = sorted(_workload() for _ in range(5))
-    measured = samples[2] / REFERENCE_S
-    try:
-        load = os.getloadavg()[0] / max(len(os.sched_getaffinity(0)), 1)
-    except (OSError, AttributeError):
-        load = 0.0
-    return max(1.0, measured, load)
+    return max(1.0, _calibration[1] if _calibration else refresh_calibration(), load_per_cpu())
+
+
+def slowdown_now() -> float:
+    """:func:`slowdown` with the calibration loop timed again now (~0.1 s here, ~2 s in the VM guest)."""
+    env = os.environ.get("BTMS_TEST_SLOWDOWN")
+    if env:
+        return max(1.0, float(env))
+    return max(1.0, refresh_calibration(0.0), load_per_cpu())
 
 
 #: the guest slowdown at which the vcan tests' rig runs (0.1 s plant step) go at 1x: the idle VM
@@ -70,7 +100,7 @@ def realtime_factor_now(at_1x: float = GUEST_REALTIME_SLOWDOWN) -> float:
 
 def scaled_realtime_factor(rtf: float, at_slowdown: float = 1.0, now: float | None = None) -> float:
     """``rtf`` (set where the machine ran at ``at_slowdown``: 1 = the idle reference host) scaled
-    down by this machine's speed ``now`` (default: slowdown(), once per process), floor 0.1."""
+    down by this machine's speed ``now`` (default: slowdown() at the call), floor 0.1."""
     now = slowdown() if now is None else now
     return float(f"{max(0.1, rtf * min(1.0, at_slowdown / now)):.3g}")
 
@@ -78,6 +108,23 @@ def scaled_realtime_factor(rtf: float, at_slowdown: float = 1.0, now: float | No
 def budget(seconds: float) -> float:
     """A time budget set on the idle reference machine, scaled to this one now."""
     return seconds * slowdown()
+
+
+def wait_until(cond, seconds: float, poll_s: float = 0.05):
+    """Poll ``cond()`` until it is truthy or ``budget(seconds)`` has passed; its last value."""
+    deadline = time.monotonic() + budget(seconds)
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(poll_s)
+    return cond()
+
+
+def pace(t0: float, i: int, period_wall_s: float) -> None:
+    """Sleep until period ``i`` of a schedule started at ``t0`` (time.monotonic): a test acting as
+    a node keeps its frame rate on average, a late wake-up is not added to every later period."""
+    time.sleep(max(0.0, t0 + i * period_wall_s - time.monotonic()))
 
 
 def btms(*args, timeout: float = 60, **kw) -> subprocess.CompletedProcess:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pytest
 from _shared import btms as _btms
+from _shared import load_per_cpu, refresh_calibration
 from _shared import slowdown as _slowdown
 
 #: seconds (on the idle reference machine) a test may take without the slow mark
@@ -17,12 +18,19 @@ SLOW_S = 2.0
 
 
 def pytest_report_header(config):
-    return f"btms: machine slowdown {_slowdown():.2f}x against the reference (timeouts and waits scale with it)"
+    return (f"btms: machine slowdown {_slowdown():.2f}x against the reference, load per CPU {load_per_cpu():.2f} "
+            f"(timeouts, waits and real-time factors scale with it, re-measured as the run goes)")
 
 
-@pytest.fixture(scope="session")
+def pytest_runtest_setup(item):
+    """The calibration loop re-timed between tests when it is stale (tests/_shared: never inside a
+    test's body, where it would compete with a running rig)."""
+    refresh_calibration()
+
+
+@pytest.fixture
 def slowdown() -> float:
-    """How many times slower than the reference this machine runs now (>= 1)."""
+    """How many times slower than the reference this machine runs now (>= 1), at the test's start."""
     return _slowdown()
 
 

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _shared import budget
 
 from btms_hil.scenario import load_scenario
 from btms_schema import ConfigError
@@ -121,7 +122,7 @@ def test_default_command_period_is_the_dbc_cycle_time():
 
 def _btms(*args, timeout=60):
     return subprocess.run([sys.executable, "-m", "btms_hil.cli", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+                          text=True, timeout=budget(timeout), stdin=subprocess.DEVNULL)
 
 
 COMMANDS = {

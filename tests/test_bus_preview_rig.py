@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _shared import budget
 from test_rig_virtual import nodes, rig, trip_csv_for, write_scenario  # noqa: F401 (rig: fixture)
 
 from btms_hil.mil import TripFrames, run_mil
@@ -41,10 +42,10 @@ def test_hil_bus_preview_receives_trip_frames_tracks_the_current_and_equals_mil(
     plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path)
     assert set(TRIP_MESSAGES) <= set(ecu.required)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     pst = plant.run()
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     assert pst.finished
     rows = {r["step"]: r for r in ecu.rows}
     assert sorted(rows) == list(range(51)) and all(r["meas_valid"] for r in rows.values())
@@ -88,10 +89,10 @@ def test_a_plant_without_trip_frames_degrades_a_bus_preview_ecu_and_names_the_me
     scn = load_scenario(write_scenario(tmp_path, duration_s=5.0, initial_temp_c=30.0, controller=BUS_NMPC))
     plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     pst = plant.run()
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     assert "TRIP_PREVIEW" not in pst.frames_sent
     assert len(ecu.rows) == 6 and all(r["mode"] == "FALLBACK" and not r["meas_valid"] for r in ecu.rows)
     assert set(ecu.stats.degraded_reasons) == {"TRIP_PREVIEW no data"}

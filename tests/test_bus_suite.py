@@ -32,6 +32,7 @@ import uuid
 
 import can
 import pytest
+from _shared import budget
 
 from btms_schema.scenario import RigConfig
 from dbc import MessageMonitor, Packer, e2e_crc, load_database, message_names
@@ -44,7 +45,7 @@ TRANSPORTS = [
 #: what python-can and our codec do alike on every transport (packing, E2E, a Notifier's thread):
 #: shown on the virtual bus; the kernel's part -- its timestamps, filters, queue -- on both
 PYTHON_ONLY = TRANSPORTS[:1]
-RECV_TIMEOUT_S = 2.0       # a frame that takes longer than this is lost (the guest is slow, not that slow)
+RECV_TIMEOUT_S = budget(2.0)    # a frame that takes longer than this is lost (the guest is slow, not that slow)
 
 
 class BusPair:
@@ -174,7 +175,8 @@ class TestBusContract:
         """PLANT_STATUS at its DBC cycle (100 ms) at real-time factor 2 (50 ms): valid while it
         comes, invalid once the last frame's bus timestamp is 3 cycles (150 ms) old judged by
         time.time(), as the nodes judge it.  Observed by polling every 2 ms; the slack allowed
-        after 150 ms is 100 ms (polling plus the VM guest's scheduling)."""
+        after 150 ms is 100 ms (polling plus the VM guest's scheduling; reference seconds, scaled by
+        the speed now)."""
         rtf = 2.0
         cycle_s = 0.1 / rtf
         timeout_s = 3 * cycle_s
@@ -200,9 +202,10 @@ class TestBusContract:
         assert monitor.update_from_message(buses.ecu.recv(RECV_TIMEOUT_S)) is None
         while monitor.is_valid("PLANT_STATUS", time.time()):
             time.sleep(0.002)
-            assert time.time() - last_ts < 2.0, "message never timed out"
+            assert time.time() - last_ts < budget(2.0), "message never timed out"
         age = time.time() - last_ts
-        assert timeout_s <= age < timeout_s + 0.1, f"timed out at {age * 1e3:.1f} ms, expected {timeout_s * 1e3:.0f} ms"
+        assert timeout_s <= age < timeout_s + budget(0.1), \
+            f"timed out at {age * 1e3:.1f} ms, expected {timeout_s * 1e3:.0f} ms"
         # at the boundary itself, by the bus timestamp: 3 cycles minus 10 us valid, 3 cycles timed out
         assert monitor.is_valid("PLANT_STATUS", last_ts + timeout_s - 1e-5)
         assert not monitor.is_valid("PLANT_STATUS", last_ts + timeout_s)
@@ -311,7 +314,7 @@ class TestBusContract:
                 monitor.latest("PLANT_MEASUREMENTS")        # reads while the notifier thread writes
                 assert monitor.reject_total() <= 3
             buses.plant.send(plant_status(packer, 9.9))
-            assert seen.wait(10.0), "the notifier thread did not deliver the last frame"
+            assert seen.wait(budget(10.0)), "the notifier thread did not deliver the last frame"
         finally:
             notifier.stop()
         assert monitor.accepted("PLANT_MEASUREMENTS") == n and monitor.accepted("PLANT_BATTERY") == n
@@ -412,7 +415,7 @@ class TestNodeReceivePath:
                 for i in range(20):                  # a babbler on IDs the plant does not receive
                     buses.ecu.send(can.Message(arbitration_id=0x700 + i, data=bytes(8), is_extended_id=False))
                 buses.ecu.send(cmd)
-            time.sleep(0.5 if buses.interface == "socketcan" else 0.05)   # all queued (the guest is slow)
+            time.sleep(budget(0.5 if buses.interface == "socketcan" else 0.05))   # all queued (the guest is slow)
             for bus in (plain, logged):
                 got = recv_queued(bus, 64)
                 assert [bytes(m.data) for m in got] == [bytes(c.data) for c in commands]
@@ -425,7 +428,7 @@ class TestNodeReceivePath:
                     for i in range(20):
                         buses.ecu.send(can.Message(arbitration_id=0x700 + i, data=bytes(8), is_extended_id=False))
                     buses.ecu.send(cmd)
-                time.sleep(0.05)
+                time.sleep(budget(0.05))
                 assert plain.recv(0.0) is None       # the head of its queue is a filtered frame
         finally:
             for bus in open_buses:
@@ -489,12 +492,12 @@ def test_vcan_flood_of_foreign_ids_costs_a_filtered_node_nothing():
         genuine = 0
         for k in range(5000):
             sender.send(can.Message(arbitration_id=0x6E0 - (k % 64), data=k.to_bytes(8, "little"),
-                                    is_extended_id=False), timeout=1.0)
+                                    is_extended_id=False), timeout=budget(1.0))
             if k % 100 == 0:
-                sender.send(plant_status(packer, k / 1000), timeout=1.0)
+                sender.send(plant_status(packer, k / 1000), timeout=budget(1.0))
                 genuine += 1
         got = []
-        while (msg := ecu.recv(0.5)) is not None:
+        while (msg := ecu.recv(budget(0.5))) is not None:
             got.append(msg)
         monitor = MessageMonitor("ECU")
         assert len(got) == genuine and all(monitor.update_from_message(m) is not None for m in got)

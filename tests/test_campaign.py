@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from _shared import budget
 
 from btms_schema import ConfigError
 
@@ -88,7 +89,7 @@ def test_resume_skips_the_rows_already_in_the_table(campaign_run):
 def test_a_bad_matrix_key_is_one_line_and_exit_2_before_anything_runs(tmp_path, matrix, line):
     (tmp_path / "c.yaml").write_text(f"base: udds_rule_based\nmatrix: {matrix}\n")
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "campaign", "c.yaml", "--out", "out"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=120)
+                       cwd=tmp_path, capture_output=True, text=True, timeout=budget(120))
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1, r.stderr
     assert __import__("re").match(line, r.stderr), r.stderr
@@ -166,7 +167,7 @@ def test_the_command_exits_1_and_says_how_many_runs_failed(tmp_path):
     taken.mkdir(parents=True)
     (taken / "notes.txt").write_text("mine\n")
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "campaign", "c.yaml", "--out", "out",
-                        "--workers", "1", "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                        "--workers", "1", "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=budget(300))
     assert r.returncode == 1, r.stderr
     assert "1 of 2 runs failed" in r.stderr and "1 ran" in r.stdout
     assert (taken / "notes.txt").read_text() == "mine\n"
@@ -192,12 +193,12 @@ def test_workers_on_another_commit_are_refused_before_anything_runs(tmp_path):
                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             with Client(cluster.scheduler_address) as c:
-                c.wait_for_workers(2, timeout=120)
+                c.wait_for_workers(2, timeout=budget(120))
             with pytest.raises(ConfigError, match=r"workers on other code than this client .*runs "
                                                   r"0123456789ab-other \(allowed"):
                 run_campaign(camp, tmp_path / "out", scheduler=cluster.scheduler_address, progress=False)
         finally:
             other.terminate()
-            other.wait(timeout=60)
+            other.wait(timeout=budget(60))
         assert not (tmp_path / "out" / "results.parquet").exists()
     assert code_version() != "0123456789ab-other"          # the client reported its own, real one

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _shared import budget
 
 from ecu_ctrl.control_model import ControlModelParams
 
@@ -14,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def btms(*args, timeout=600):
     return subprocess.run([sys.executable, "-m", "btms_hil.cli", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=budget(timeout))
 
 
 def test_mil_writes_timeseries_plot_and_summary(tmp_path):
@@ -91,7 +92,7 @@ def test_help_imports_neither_python_can_nor_numpy():
             "    try:\n        cli.main(['--help'])\n    except SystemExit:\n        pass\n"
             "print(sorted(m for m in ('can', 'numpy', 'asammdf', 'matplotlib', 'dbc')\n"
             "             if sys.modules.get(m) is not None))")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=budget(60))
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
 
 

@@ -5,6 +5,7 @@ import subprocess
 from pathlib import Path
 
 import yaml
+from _shared import budget
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,7 +21,8 @@ def _compose_cmd():
 
 def test_compose_config_is_valid_and_uses_host_network():
     env = dict(os.environ, SCENARIO="./btms_hil/scenarios/udds_rule_based.yaml", RUNS_DIR="./runs")
-    r = subprocess.run(_compose_cmd() + ["config"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=60)
+    r = subprocess.run(_compose_cmd() + ["config"], cwd=ROOT, capture_output=True, text=True, env=env,
+                       timeout=budget(60))
     assert r.returncode == 0, r.stderr
     cfg = yaml.safe_load(r.stdout)
     assert set(cfg["services"]) == {"plant", "ecu"}
@@ -44,7 +46,8 @@ def test_the_ecu_waits_for_a_healthy_plant_and_stops_with_it():
     import cantools
 
     env = dict(os.environ, SCENARIO="./btms_hil/scenarios/udds_rule_based.yaml", RUNS_DIR="./runs")
-    r = subprocess.run(_compose_cmd() + ["config"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=60)
+    r = subprocess.run(_compose_cmd() + ["config"], cwd=ROOT, capture_output=True, text=True, env=env,
+                       timeout=budget(60))
     assert r.returncode == 0, r.stderr
     cfg = yaml.safe_load(r.stdout)
     plant, ecu = cfg["services"]["plant"], cfg["services"]["ecu"]

@@ -16,6 +16,7 @@ import canmatrix.formats
 import cantools
 import numpy as np
 import pytest
+from _shared import budget
 from crccheck.crc import Crc8SaeJ1850
 
 import dbc
@@ -158,7 +159,7 @@ def test_value_tables_match_the_controller_code(cdb):
 
 def test_cantools_dump_reads_well():
     out = subprocess.run([sys.executable, "-m", "cantools", "dump", "--with-comments",
-                          str(DBC_PATH)], capture_output=True, text=True, timeout=60)
+                          str(DBC_PATH)], capture_output=True, text=True, timeout=budget(60))
     assert out.returncode == 0, out.stderr
     for m in _control(load_database()):
         block = out.stdout.split(f"Name:           {m.name}\n", 1)
@@ -438,7 +439,7 @@ def test_monitor_as_python_can_listener_on_virtual_bus():
                                     TemperingPowerCmd=0, ControllerMode="NMPC",
                                     ControlStep=step).to_message())
             tx.send(can.Message(arbitration_id=0x100, is_extended_id=False, is_remote_frame=True))
-            deadline = time.monotonic() + 5.0
+            deadline = time.monotonic() + budget(5.0)
             while time.monotonic() < deadline and mon.ignored_frames < 1:
                 time.sleep(0.005)
         finally:

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _shared import budget
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,7 +18,7 @@ def test_demo_shows_hil_mil_and_the_thermostat(tmp_path):
                                                                               "realtime_factor: 20"))
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.demo", "--in-process", "--scenario", str(scn), "--out",
-                        str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+                        str(out)], cwd=ROOT, capture_output=True, text=True, timeout=budget(600))
     # exit 4: the HIL run completed but is INVALID (a loaded host): the demo still shows its comparison
     assert r.returncode in (0, 4), r.stderr[-2000:]
     assert ("demo: INVALID: " in r.stdout) == (r.returncode == 4)

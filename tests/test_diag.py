@@ -12,13 +12,13 @@ from pathlib import Path
 
 import can
 import pytest
+from _shared import budget, pace, scaled_realtime_factor
 
 pytest.importorskip("udsoncan")
 pytest.importorskip("isotp")
 
 import udsoncan.exceptions as ue  # noqa: E402
 from test_rig_virtual import (  # noqa: E402
-    RTF,
     _FakePlant,
     node_file,
     rig,  # noqa: E402,F401  (the fixture)
@@ -94,7 +94,7 @@ def bench():
     mem = d.FaultMemory()
     mem.report("timeout_PLANT_MEASUREMENTS", True, 12.5)
     mem.report("over_temperature", False, 12.5)
-    with bench_ecu(mem.image()) as bus, uds_client(bus, timeout_s=1.0) as client:
+    with bench_ecu(mem.image()) as bus, uds_client(bus, timeout_s=budget(1.0)) as client:
         yield client
 
 
@@ -118,7 +118,7 @@ def test_dids_sessions_and_security(bench):
     vals = client.read_data_by_identifier([d.DID_SOFTWARE_VERSION, d.DID_ACTIVE_SESSION]).service_data.values
     assert vals[d.DID_SOFTWARE_VERSION].startswith("btms-hil") and vals[d.DID_ACTIVE_SESSION] == (1,)
     client.conn.send(b"\x22\x12\x34")                              # unknown DID: requestOutOfRange
-    assert client.conn.wait_frame(timeout=1.0) == b"\x7f\x22\x31"
+    assert client.conn.wait_frame(timeout=budget(1.0)) == b"\x7f\x22\x31"
     with pytest.raises(ue.NegativeResponseException) as exc:      # the fan test needs extended + unlock
         client.start_routine(d.RID_FAN_TEST)
     assert exc.value.response.code == 0x7F
@@ -151,13 +151,13 @@ def test_a_client_from_the_documented_table_alone(bench):
     client = bench
     conn = client.conn
     conn.send(bytes((0x19, 0x02, CDTC)))
-    resp = conn.wait_frame(timeout=1.0)
+    resp = conn.wait_frame(timeout=budget(1.0))
     assert resp[:2] == b"\x59\x02"
     records = [(int.from_bytes(resp[i:i + 3], "big"), resp[i + 3]) for i in range(3, len(resp), 4)]
     assert [(dtcs[c], s & CDTC) for c, s in records] == [("timeout_PLANT_MEASUREMENTS", CDTC)]
     for did in (0x0100, 0x0101, 0x0102):
         conn.send(bytes((0x22,)) + did.to_bytes(2, "big"))
-        resp = conn.wait_frame(timeout=1.0)
+        resp = conn.wait_frame(timeout=budget(1.0))
         assert resp[:3] == b"\x62" + did.to_bytes(2, "big") and len(resp) - 3 == struct.calcsize(dids[did])
 
 
@@ -209,25 +209,27 @@ def test_live_ecu_records_timeout_and_e2e_dtcs_and_keeps_them_in_its_image(tmp_p
     """Corrupt measurement frames (bad CRC) for 1.3 s of plant time: the ECU's UDS server,
     queried during the run, reports the E2E and timeout DTCs of PLANT_MEASUREMENTS confirmed and
     the temperature the fake plant sends; the image it writes at the end holds the same."""
-    rtf = 2.0           # 150 ms wall of timeout: a loaded host's sleep jitter does not time frames out
+    # 2x on the idle reference host, slower on a busier one (150 ms wall of timeout at 2x: a loaded
+    # host's sleep jitter does not time frames out)
+    rtf = scaled_realtime_factor(2.0)
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0, rtf=rtf))
     ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
                   realtime_factor=rtf, out_dir=tmp_path / "ecu")
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     fake = _FakePlant(rig.bus())
     corrupt = set(range(15, 28))
     t0 = time.monotonic()
     for i in range(41):
         fake.period(i / 10, 32.0 + 0.01 * i, corrupt_meas=i in corrupt)
-        time.sleep(max(0.0, t0 + (i + 1) * 0.1 / rtf - time.monotonic()))
-    time.sleep(0.05)
-    with uds_client(rig.bus(), timeout_s=2.0) as client:
+        pace(t0, i + 1, 0.1 / rtf)
+    time.sleep(budget(0.05))
+    with uds_client(rig.bus(), timeout_s=budget(2.0)) as client:
         confirmed = {x["name"] for x in read_dtcs(client, CDTC)}
         temps = client.read_data_by_identifier(d.DID_TEMPERATURES).service_data.values[d.DID_TEMPERATURES]
         failing = {x["name"] for x in read_dtcs(client, TF)}
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     assert confirmed == {"timeout_PLANT_MEASUREMENTS", "e2e_PLANT_MEASUREMENTS"}
     assert failing == set()                                         # healed by the end
     assert temps == pytest.approx((32.4, 25.0), abs=0.006)          # the last sample's (t = 4 s) frame
@@ -243,17 +245,18 @@ def test_fan_test_routine_is_applied_by_the_real_plant(tmp_path, rig):  # noqa: 
     reports what the plant applied; then the controller commands again."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=30.0, initial_temp_c=30.0))
     f = node_file(scn, rig)
-    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=RTF,
+    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=scn.rig.realtime_factor,
                   out_dir=tmp_path / "ecu")
     plant = build_node(f, rig.bus(), out_dir=tmp_path / "plant")
     rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     rig.start(plant.run)
-    time.sleep(0.5)                                                 # ~5 s plant time of normal control
+    rtf = scn.rig.realtime_factor
+    time.sleep(5.0 / rtf)                                           # ~5 s plant time of normal control
     assert not [m for m in rig.tap.frames if m.arbitration_id >= 0x7E0]   # neither node sends UDS/XCP unasked
-    with uds_client(rig.bus(), timeout_s=2.0) as client:
-        res = run_fan_test(client, 60.0, 3, wait_s=10.0)
-    time.sleep(0.3)
+    with uds_client(rig.bus(), timeout_s=budget(2.0)) as client:
+        res = run_fan_test(client, 60.0, 3, wait_s=budget(10.0))
+    time.sleep(3.0 / rtf)                                           # the controller's samples after it
     cmds = [(int(v["ControlStep"]), v["FanVelocityCmd"]) for _, v in rig.tap.decoded("ECU_FAN_COMMAND")]
     tested = [k for k, fan in cmds if fan == pytest.approx(60.0)]
     assert len(tested) == 3 and tested == list(range(tested[0], tested[0] + 3))
@@ -281,16 +284,17 @@ def test_unknown_request_ids_never_reach_the_e2e_monitor(tmp_path, rig):  # noqa
     """A UDS request is routed to the diagnostic shell, not counted as an unknown or rejected
     plant frame (MeasRejectCount stays 0)."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
-    ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)), realtime_factor=RTF)
+    ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
+                  realtime_factor=scn.rig.realtime_factor)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     tester = rig.bus()
     tester.send(can.Message(arbitration_id=0x7E0, data=bytes((0x02, 0x10, 0x03)) + b"\xcc" * 5, is_extended_id=False))
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + budget(2.0)
     while time.monotonic() < deadline and not any(m.arbitration_id == 0x7E8 for m in rig.tap.frames):
         time.sleep(0.01)
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     resp = next(m for m in rig.tap.frames if m.arbitration_id == 0x7E8)
     assert bytes(resp.data[:3]) == b"\x06\x50\x03" and len(resp.data) == 8
     assert ecu.monitor.reject_total() == 0 and ecu.monitor.unknown_id_count == 0
@@ -314,6 +318,7 @@ def test_a_contract_without_the_transport_frames_runs_the_ecu_without_diagnostic
     assert not [m for m in db.messages if m.frame_id >= 0x7E0]
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
     ecu = EcuNode(can.Bus(interface="virtual", channel=f"foreign-{id(db)}"),
-                  build_application(scn.file, trip_csv_for(scn, tmp_path)), db=str(path), realtime_factor=RTF)
+                  build_application(scn.file, trip_csv_for(scn, tmp_path)), db=str(path),
+                  realtime_factor=scn.rig.realtime_factor)
     assert ecu.diag is None and ecu._receiver.transport_ids == frozenset()
     ecu.bus.shutdown()

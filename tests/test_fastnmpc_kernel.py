@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _shared import budget
 
 from btms_schema.errors import SolverError
 from ecu_ctrl.control_model import ControlModelParams
@@ -112,7 +113,7 @@ def run_sanitized(tests, tmp: Path):
                ASAN_OPTIONS=f"detect_leaks=0:exitcode=86:log_path={tmp / 'asan'}",
                UBSAN_OPTIONS=f"halt_on_error=1:print_stacktrace=1:exitcode=87:log_path={tmp / 'ubsan'}")
     return subprocess.run([sys.executable, "-c", _CHILD, *tests], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=900)
+                          text=True, timeout=budget(900))
 
 
 def sanitizer_reports(tmp: Path, res) -> str:
@@ -145,5 +146,6 @@ def test_sanitized_build_needs_the_preloaded_runtime_and_says_so(tmp_path):
             "try:\n    fk.load()\nexcept ImportError as e:\n    print('REFUSED', e)\n")
     env = dict(os.environ, BTMS_FASTNMPC_SANITIZE="1", BTMS_FASTNMPC_CACHE=str(tmp_path))
     env.pop("LD_PRELOAD", None)
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=budget(120))
     assert "REFUSED" in res.stdout and "LD_PRELOAD" in res.stdout, res.stdout + res.stderr

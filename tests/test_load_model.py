@@ -11,6 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _shared import budget
 
 from btms_schema import ConfigError
 from ecu_ctrl.load_model import LoadModel, fit_load_model, interval_rms, load_model_path
@@ -229,13 +230,13 @@ def test_identify_load_command_writes_a_model_with_its_provenance(tmp_path):
 
     out = tmp_path / "lm.yaml"
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "identify-load", "--fit", "udds", "--validate", "hwfet",
-                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+                        "--out", str(out)], capture_output=True, text=True, timeout=budget(300))
     assert r.returncode == 0, r.stderr
     m = LoadModel.load(out)
     assert m.provenance["command"] == f"btms identify-load --fit udds --validate hwfet --out {out}"
     assert m.provenance["fit_cycles"] == ["udds"] and m.provenance["validation"][0]["cycle"] == "hwfet"
     assert "validation on hwfet" in r.stdout
     bad = subprocess.run([sys.executable, "-m", "btms_hil.cli", "identify-load", "--fit", "udds", "--validate", "udds",
-                          "--out", str(tmp_path / "x.yaml")], capture_output=True, text=True, timeout=300)
+                          "--out", str(tmp_path / "x.yaml")], capture_output=True, text=True, timeout=budget(300))
     assert bad.returncode == 2 and "--validate: ['udds'] are also fitted" in bad.stderr
     assert not (tmp_path / "x.yaml").exists()

@@ -126,7 +126,7 @@ def test_hil_netns_runs_plant_and_ecu_as_two_processes_on_udp_multicast(tmp_path
                    "controller: {type: pid, setpoint_c: 35.0}\nrig: {realtime_factor: 10}\n")
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(scn), "--netns", "--out", str(out),
-                        "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=budget(300))
     # exit 4: the run completed but its validity verdict says INVALID (a loaded host); the last line says why
     assert r.returncode in (0, 4), r.stderr[-2000:]
     verdict = json.loads((out / "summary.json").read_text())["validity"]
@@ -193,7 +193,7 @@ def test_udp_node_bus_drops_foreign_ids_in_the_kernel(netns_ok, tmp_path):
     script.write_text(FILTER_INSIDE)
     group, port = run_group(str(tmp_path))
     r = subprocess.run(netns_argv([sys.executable, str(script), group, str(port)]), capture_output=True, text=True,
-                       timeout=120, cwd=ROOT)
+                       timeout=budget(120), cwd=ROOT)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert len(res["tap"]) == 0x800 + 2
@@ -219,7 +219,7 @@ def test_netns_as_root_is_a_network_namespace_alone_where_sched_fifo_works(netns
     probe = ("import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5)); "
              "print(os.sched_getscheduler(0) == os.SCHED_FIFO, open('/proc/net/dev').read().count(':'))")
     r = subprocess.run([sys.executable, "-m", "btms_hil.netns", "--", sys.executable, "-c", probe],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=budget(60))
     assert r.returncode == 0, r.stderr
     fifo, links = r.stdout.split()
     assert fifo == "True" and links == "1"          # FIFO granted, and lo is the only interface

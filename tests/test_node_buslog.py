@@ -20,6 +20,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from _shared import budget, slowdown
 
 from btms_hil.hil import UDP_GROUP, read_csv
 from btms_hil.netns import netns_argv, unavailable
@@ -40,18 +41,18 @@ rig: {{interface: udp_multicast, channel: "{UDP_GROUP}", realtime_factor: 10}}
 INSIDE = r'''
 import signal, subprocess, sys, time
 from pathlib import Path
-scn, d = sys.argv[1], Path(sys.argv[2])
+scn, d, slow = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])   # slow: tests/_shared.slowdown()
 py = sys.executable
 ecu = subprocess.Popen([py, "-m", "ecu_ctrl.node", scn, "--out", str(d / "ecu"), "--bus-log", str(d / "ecu.blf")])
-end = time.monotonic() + 120
+end = time.monotonic() + 120 * slow
 while not (d / "ecu" / "ecu.ready").exists():
     assert ecu.poll() is None and time.monotonic() < end, "ECU did not come up"
     time.sleep(0.05)
 plant = subprocess.run([py, "-m", "plant_sim.node", scn, "--out", str(d / "plant"), "--bus-log",
                         str(d / "plant.asc")])
-time.sleep(0.3)                  # the plant's last frames reach the ECU
+time.sleep(0.3 * slow)           # the plant's last frames reach the ECU
 ecu.send_signal(signal.SIGINT)
-sys.exit(plant.returncode or ecu.wait(60))
+sys.exit(plant.returncode or ecu.wait(60 * slow))
 '''
 
 
@@ -63,8 +64,8 @@ def nodes(tmp_path_factory):
     d = tmp_path_factory.mktemp("nodelog")
     (d / "s.yaml").write_text(SCENARIO)
     (d / "inside.py").write_text(INSIDE)
-    r = subprocess.run(netns_argv([sys.executable, str(d / "inside.py"), str(d / "s.yaml"), str(d)]), cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
+    argv = [sys.executable, str(d / "inside.py"), str(d / "s.yaml"), str(d), str(slowdown())]
+    r = subprocess.run(netns_argv(argv), cwd=ROOT, capture_output=True, text=True, timeout=budget(300))
     assert r.returncode == 0, r.stderr[-3000:]
     return d
 
@@ -131,7 +132,7 @@ def test_a_bad_log_suffix_is_one_line_and_exit_2_before_anything_runs(node, tmp_
     (tmp_path / "s.yaml").write_text(SCENARIO)
     r = subprocess.run([sys.executable, "-m", node, str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"),
                         "--bus-log", str(tmp_path / "bus.txt")], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60)
+                       timeout=budget(60))
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0
     assert "--bus-log: " in r.stderr and f"has no known log suffix (allowed: {', '.join(FORMATS)})" in r.stderr
@@ -143,7 +144,7 @@ def test_both_node_commands_take_the_shells_options_and_name_every_log_format(no
     """One node shell (dbc.node_runtime.add_node_arguments): the same options on both nodes, and
     the --bus-log help names every format dbc.buslog.FORMATS knows, as btms hil's does."""
     r = subprocess.run([sys.executable, "-m", node, "--help"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60, env={**os.environ, "COLUMNS": "400"})
+                       timeout=budget(60), env={**os.environ, "COLUMNS": "400"})
     assert r.returncode == 0
     for option in ("--out", "--rt-priority", "--cpu", "--secoc-key", "--channel", "--bus-log"):
         assert option in r.stdout, option

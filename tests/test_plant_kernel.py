@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _shared import budget
 from test_fastnmpc_kernel import CC, _libasan, needs_cc, sanitizer_reports
 
 from plant_sim.config import PlantConfig
@@ -157,7 +158,7 @@ def test_agreement_under_address_and_undefined_sanitizers(tmp_path):
                UBSAN_OPTIONS=f"halt_on_error=1:print_stacktrace=1:exitcode=87:log_path={tmp_path / 'ubsan'}")
     env.pop("BTMS_PLANT_KERNEL", None)
     res = subprocess.run([sys.executable, "-c", _CHILD, *tests], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=900)
+                         text=True, timeout=budget(900))
     out = res.stdout + res.stderr
     reports = sanitizer_reports(tmp_path, res)
     assert not reports, reports[:4000]

@@ -17,6 +17,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from _shared import budget
 
 from btms_schema.args import PARSE_ONLY_ENV
 
@@ -40,7 +41,7 @@ def _words(line: str) -> list[str]:
 
 
 def _run(argv, env=None, timeout=120):
-    return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=budget(timeout),
                           env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}, stdin=subprocess.DEVNULL)
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from _shared import rig_scenario, scaled_realtime_factor
+from _shared import budget, pace, rig_scenario, scaled_realtime_factor
 
 from btms_hil.hil import read_csv, run_hil
 from btms_hil.mil import run_mil
@@ -35,15 +35,21 @@ from plant_sim.node import PlantNode, build_node
 
 ROOT = Path(__file__).resolve().parents[1]
 DB = load_database()
-# 10 ms plant step -> 1 ms wall step at 10x on the idle reference host (3 frame cycles = 30 ms of wall
-# time); slower on a busier machine (a fresh clone's make test at host load 9-11: 1788 plant overruns
-# at 10x and a PLANT_STATUS cycle 11 % short), the bounds being in plant time
-RTF = scaled_realtime_factor(10.0)
 
 
-def write_scenario(tmp_path: Path, name: str = "rig", *, rtf: float = RTF, **kw) -> Path:
-    """tests/_shared.rig_scenario at this file's real-time factor."""
-    return rig_scenario(tmp_path, name, rtf=rtf, **kw)
+def rig_rtf() -> float:
+    """This file's real-time factor, measured at the call (a test's start, not the module's import:
+    load that comes later in the session counts). 10 ms plant step -> 1 ms wall step at 10x on the
+    idle reference host (3 frame cycles = 30 ms of wall time); slower on a busier machine (a fresh
+    clone's make test at host load 9-11: 1788 plant overruns at 10x and a PLANT_STATUS cycle 11 %
+    short), the bounds being in plant time. A test reads it back from its scenario
+    (``scn.rig.realtime_factor``) so both nodes and the checks use the same one."""
+    return scaled_realtime_factor(10.0)
+
+
+def write_scenario(tmp_path: Path, name: str = "rig", *, rtf: float | None = None, **kw) -> Path:
+    """tests/_shared.rig_scenario at this file's real-time factor now (``rig_rtf``)."""
+    return rig_scenario(tmp_path, name, rtf=rig_rtf() if rtf is None else rtf, **kw)
 
 
 class BusTap(can.Listener):
@@ -95,7 +101,7 @@ class Rig:
     def close(self):
         for th, stop in self.threads:
             stop.set()
-            th.join(10)
+            th.join(budget(10))
         self._notifier.stop()
         for b in self.buses:
             b.shutdown()
@@ -139,10 +145,10 @@ def test_full_loop_aligned_commands_applied_and_close_to_mil(tmp_path, rig):
     trip = trip_csv_for(scn, tmp_path)
     plant, ecu = nodes(scn, rig, trip, tmp_path)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     pst = plant.run()
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     assert pst.finished and pst.steps == 4100                     # 41 s of UDDS[0:40] (1 Hz samples)
     rows = ecu.rows
     # one controller step per second of plant time, each at exactly PlantTime = k s, all valid
@@ -164,7 +170,8 @@ def test_full_loop_aligned_commands_applied_and_close_to_mil(tmp_path, rig):
     temp_plant = np.array([r["module_temp_c"] for r in plant.rows])
     assert [r["module_temp_c"] for r in rows] == pytest.approx(np.interp(range(41), t_plant, temp_plant), abs=0.0051)
     # the bus obeyed the contract: every frame valid, cycle times as the DBC (scaled by RTF) says
-    report = check_log(rig.tap.write_log(tmp_path / "bus.log"), realtime_factor=RTF, cycle_tolerance=0.15)
+    report = check_log(rig.tap.write_log(tmp_path / "bus.log"), realtime_factor=scn.rig.realtime_factor,
+                       cycle_tolerance=0.15)
     assert report.ok, report.summary()
     # one per 100 ms cycle, staggered one plant step before each PLANT_STATUS, plus step 0's burst
     assert report.messages["PLANT_MEASUREMENTS"].frames == 410 + 1
@@ -184,7 +191,7 @@ def _plant_alone(tmp_path, rig, *, duration_s=30.0, command_cycle_s=1.0):
 
 
 def _wait_plant_time(node: PlantNode, t_s: float, timeout_s: float = 20.0):
-    end = time.monotonic() + timeout_s
+    end = time.monotonic() + budget(timeout_s)
     while node.stats.plant_time_s < t_s:
         assert time.monotonic() < end, f"plant did not reach t = {t_s} s"
         time.sleep(0.002)
@@ -260,7 +267,7 @@ def test_plant_safe_fan_before_first_command_and_after_timeout(tmp_path, rig):
     first_safe = min(ts for ts, v in status if ts > last_cmd_wall and v["SafeFanActive"] == 1)
     # timed out after 3 command cycles (3 s of plant time = 3/RTF s of bus time) -- not before
     # (exactly 3 cycles old is timed out), and not much later than the plant's frame period
-    age = (first_safe - last_cmd_wall) * RTF
+    age = (first_safe - last_cmd_wall) * scn.rig.realtime_factor
     assert 2.9 <= age <= 3.0 + 0.3, age
     assert all(v["FanVelocityApplied"] == pytest.approx(scn.plant.safe_fan_mps) and v["CmdTimeoutActive"] == 1
                for ts, v in status if ts > first_safe)
@@ -271,7 +278,7 @@ def test_ecu_stopped_plant_goes_to_safe_fan_within_3_command_cycles(tmp_path, ri
     scn = load_scenario(write_scenario(tmp_path, duration_s=20.0, initial_temp_c=30.0))
     plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path)
     _, ecu_stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     rig.start(plant.run)
     _wait_plant_time(plant, 6.5)
     ecu_stop.set()
@@ -307,13 +314,13 @@ class _FailingSolver(Controller):
 def test_solver_failure_uses_rule_based_fallback_and_reports_it(tmp_path, rig):
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0, initial_temp_c=36.0))
     app = EcuApplication(_FailingSolver({3, 4}), build_controller(fallback_spec(scn.controller_spec)))
-    ecu = EcuNode(rig.bus(), app, realtime_factor=RTF)
+    ecu = EcuNode(rig.bus(), app, realtime_factor=scn.rig.realtime_factor)
     plant = build_node(node_file(scn, rig), rig.bus())
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     plant.run()
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     status = [v for _, v in rig.tap.decoded("ECU_STATUS")]
     cmds = {int(v["ControlStep"]): v for _, v in rig.tap.decoded("ECU_FAN_COMMAND")}
     failed = [v for v in status if v["FallbackActive"] == 1]
@@ -361,18 +368,19 @@ def test_ecu_rejects_corrupt_measurements_and_degrades_instead_of_going_silent(t
     fan (v_max = 24 m/s) with ControllerMode FALLBACK, logged on entry and exit."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
     ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
-                  realtime_factor=RTF, out_dir=tmp_path / "ecu")
+                  realtime_factor=scn.rig.realtime_factor, out_dir=tmp_path / "ecu")
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     fake = _FakePlant(rig.bus())
-    period_wall = 0.1 / RTF
+    period_wall = 0.1 / scn.rig.realtime_factor
     corrupt = set(range(15, 28))            # plant time 1.5 .. 2.7 s: 13 corrupt measurement frames
+    t0 = time.monotonic()
     for i in range(41):                     # plant time 0 .. 4 s
         fake.period(i / 10, 32.0, corrupt_meas=i in corrupt)
-        time.sleep(period_wall)
-    time.sleep(0.05)
+        pace(t0, i + 1, period_wall)
+    time.sleep(budget(0.05))
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     cmd_frames = rig.tap.decoded("ECU_FAN_COMMAND")
     by_step = {int(v["ControlStep"]): v for _, v in cmd_frames}
     assert sorted(by_step) == [0, 1, 2, 3, 4]           # no sample without a command
@@ -415,19 +423,20 @@ def test_ecu_sample_zero_is_taken_when_the_plant_sends_status_first(tmp_path, ri
     arrived) lost sample 0 to such a plant."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
     ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
-                  realtime_factor=RTF)
+                  realtime_factor=scn.rig.realtime_factor)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     bus, pk = rig.bus(), Packer("PLANT")
+    t0 = time.monotonic()
     for i in range(31):                     # plant time 0 .. 3 s, STATUS first in each period
         bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
                          CmdTimeoutActive=0).to_message())
         bus.send(pk.pack("PLANT_MEASUREMENTS", ModuleTemp=30.0 + i / 10, InletAirTemp=25.0,
                          CellCurrent=10.0).to_message())
-        time.sleep(0.1 / RTF)
-    time.sleep(0.05)
+        pace(t0, i + 1, 0.1 / scn.rig.realtime_factor)
+    time.sleep(budget(0.05))
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     steps = sorted(int(v["ControlStep"]) for _, v in rig.tap.decoded("ECU_FAN_COMMAND"))
     assert steps == [0, 1, 2, 3]
     rows = {r["step"]: r for r in ecu.rows}
@@ -441,19 +450,20 @@ def test_ecu_flags_a_slow_measurement_stream_between_samples(tmp_path, rig):
     continuous supervision counts every gap."""
     scn = load_scenario(write_scenario(tmp_path, duration_s=8.0))
     ecu = EcuNode(rig.bus(), build_application(node_file(scn, rig), trip_csv_for(scn, tmp_path)),
-                  realtime_factor=RTF)
+                  realtime_factor=scn.rig.realtime_factor)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     bus, pk = rig.bus(), Packer("PLANT")
+    t0 = time.monotonic()
     for i in range(41):
         if i % 5 == 0:
             bus.send(pk.pack("PLANT_MEASUREMENTS", ModuleTemp=30.0, InletAirTemp=25.0,
                              CellCurrent=10.0).to_message())
         bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
                          CmdTimeoutActive=0).to_message())
-        time.sleep(0.1 / RTF)
+        pace(t0, i + 1, 0.1 / scn.rig.realtime_factor)
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     # 9 frames at 0, 0.5, .. 4.0 s: 8 gaps of 500 ms, each longer than the 300 ms timeout
     assert ecu.stats.meas_timeouts["PLANT_MEASUREMENTS"] >= 8
     assert ecu.stats.meas_timeouts["PLANT_STATUS"] == 0
@@ -463,7 +473,7 @@ def test_ecu_flags_a_slow_measurement_stream_between_samples(tmp_path, rig):
 
 def _run(args, timeout=60, **kw):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=budget(timeout), cwd=ROOT,
                           env=env, **kw)
 
 
@@ -478,8 +488,8 @@ def test_node_without_bus_says_how_to_create_it_and_exits_2(tmp_path, module):
 
 @pytest.mark.parametrize("module", ["plant_sim.node", "ecu_ctrl.node"])
 def test_node_with_bad_scenario_names_the_key_and_exits_2(tmp_path, module):
-    scn = write_scenario(tmp_path)
-    scn.write_text(scn.read_text().replace(f"realtime_factor: {RTF}", "realtime_factor: 5000"))
+    scn = write_scenario(tmp_path, rtf=10.0)
+    scn.write_text(scn.read_text().replace("realtime_factor: 10.0", "realtime_factor: 5000"))
     proc = _run(["-m", module, str(scn), "--out", str(tmp_path / "out")])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     line, = proc.stderr.strip().splitlines()
@@ -493,12 +503,12 @@ def test_plant_process_stops_on_sigint_with_its_logs_flushed(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "plant_sim.node", str(scn), "--out", str(tmp_path)],
                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     csv_path = tmp_path / "plant.csv"
-    end = time.monotonic() + 30
+    end = time.monotonic() + budget(30)
     while not (csv_path.exists() and csv_path.read_text().count("\n") > 21):   # header + 21 rows
         assert time.monotonic() < end and proc.poll() is None
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=20)
+    _, err = proc.communicate(timeout=budget(20))
     assert proc.returncode == 0 and "Traceback" not in err and "stopped at" in err
     rows = read_csv(csv_path)
     summary = (tmp_path / "plant_summary.json").read_text()
@@ -585,10 +595,10 @@ def test_mil_and_hil_apply_the_same_commands_under_solver_failures(tmp_path, rig
     app = EcuApplication(_ScriptedSolver(), build_controller(fallback_spec(scn.controller_spec)))
     plant, ecu = nodes(scn, rig, trip_csv_for(scn, tmp_path), tmp_path, app=app)
     th, stop = rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     plant.run()
     stop.set()
-    th.join(10)
+    th.join(budget(10))
     hil = {r["step"]: r for r in ecu.rows if r["meas_valid"]}
     assert set(range(10)) <= set(hil) and len(mil.rows) >= 10
     for i, row in enumerate(mil.rows[:10]):

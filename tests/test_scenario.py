@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _shared import budget
 
 from btms_hil.scenario import load_scenario, packaged_scenarios
 from btms_schema import ConfigError
@@ -55,7 +56,7 @@ def test_bad_yaml_and_missing_file(tmp_path):
 def test_cli_reports_bad_scenario_in_one_line_exit_2(tmp_path):
     p = _write(tmp_path, "plant: {cabin_temp_c: 99}\n")
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "mil", str(p), "--quiet"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+                       capture_output=True, text=True, cwd=ROOT, timeout=budget(120))
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

@@ -195,7 +195,7 @@ def wait_for(cond, timeout_s: float, what: str, procs: Processes, out: Path, mus
 
 def cansend(frame_id: int, data: bytes, channel: str) -> float:
     t = time.time()
-    subprocess.run(["cansend", channel, f"{frame_id:03X}#{data.hex().upper()}"], check=True, timeout=30)
+    subprocess.run(["cansend", channel, f"{frame_id:03X}#{data.hex().upper()}"], check=True, timeout=budget(30))
     return t
 
 
@@ -265,7 +265,7 @@ def run(tmp_path_factory) -> RigRun:
         for args in (["-I", "r", "-L", "r", "-D", "r"], ["-I", f"{CMD.frame_id:03X}", "-L", "8", "-D", "r"]):
             gap_ms = f"{CANGEN_GAP_MS / rtf:.0f}"      # the same random frames per plant second
             gen = subprocess.run(["cangen", channel, *args, "-g", gap_ms, "-n", str(CANGEN_FRAMES), "-v"],
-                                 capture_output=True, text=True, timeout=120)
+                                 capture_output=True, text=True, timeout=budget(120))
             assert gen.returncode == 0, gen.stderr
             r.cangen += parse_cangen(gen.stdout)
         r.marks["cangen_end"] = time.time()

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import can
 import pytest
+from _shared import budget, wait_until
 
 from btms_hil.scenario import load_scenario
 from btms_schema.scenario import RigConfig
@@ -106,7 +107,7 @@ def test_replays_a_log_at_speed_to_the_last_frame(tmp_path):
     state = ViewState(None)
     t0 = time.monotonic()
     rep = LogReplay(log, state, speed=2.0).start()
-    rep.join(10)
+    rep.join(budget(10))
     took = time.monotonic() - t0
     assert state.finished.endswith("120 frames")
     assert state.latest("PLANT_MEASUREMENTS")["ModuleTemp"] == pytest.approx(frames[-2][1], abs=TEMP_LSB_C)
@@ -136,7 +137,7 @@ def test_listens_on_127_0_0_1_only():
     server = ViewServer(ViewState(1.0), port=0).start()
     try:
         assert _listening(server.port) == [VIEW_HOST]
-        with urllib.request.urlopen(server.url, timeout=10) as r:
+        with urllib.request.urlopen(server.url, timeout=budget(10)) as r:
             assert r.status == 200 and b"bokeh" in r.read().lower()
     finally:
         server.close()
@@ -175,7 +176,7 @@ def test_hil_view_listens_on_the_in_process_rigs_virtual_bus_and_refuses_netns(c
         frames = _plant_frames(5, speedup=10.0)
         for msg, _ in frames:
             tx.send(msg)
-        got = _wait(lambda: server.state.latest("PLANT_MEASUREMENTS"), 20)
+        got = wait_until(lambda: server.state.latest("PLANT_MEASUREMENTS"), 20)
         assert got, f"nothing decoded: {server.state.frames} frames read"
         assert got["ModuleTemp"] == pytest.approx(frames[-2][1], abs=TEMP_LSB_C)
         assert server.state.realtime_factor == 10.0          # the rig's, not measured
@@ -192,7 +193,7 @@ def test_hil_view_listens_on_the_in_process_rigs_virtual_bus_and_refuses_netns(c
 def test_btms_help_does_not_import_bokeh():
     r = subprocess.run([sys.executable, "-c", "import sys, btms_hil.cli, btms_hil.view; "
                         "print(any(m.split('.')[0] in ('bokeh', 'tornado') for m in sys.modules))"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+                       cwd=ROOT, capture_output=True, text=True, timeout=budget(60))
     assert r.stdout.strip() == "False", r.stderr
 
 
@@ -217,16 +218,6 @@ JS_PLOTTED = """for (const m of Bokeh.documents[0].all_models)
   return null;"""
 
 
-def _wait(fn, timeout_s: float, poll_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = fn()
-        if v:
-            return v
-        time.sleep(poll_s)
-    return fn()
-
-
 @pytest.mark.skipif(not (CHROMIUM.exists() and CHROMEDRIVER.exists()),
                     reason="no chromium/chromium-driver: launch_scripts/test-deps.sh installs them")
 def test_headless_chromium_shows_the_bus_temperature_within_one_sample():
@@ -247,15 +238,17 @@ def test_headless_chromium_shows_the_bus_temperature_within_one_sample():
     t0 = time.monotonic()
     driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
     try:
-        driver.set_page_load_timeout(20)
-        driver.set_script_timeout(30)
+        # reference seconds scaled by the speed now (two CPU burners beside make test starved the
+        # renderer past a fixed 30 s script timeout)
+        driver.set_page_load_timeout(budget(20))
+        driver.set_script_timeout(budget(30))
         from selenium.common.exceptions import TimeoutException
 
         try:
             driver.get(server.url)
         except TimeoutException:        # a renderer starved by a loaded host: one more try, still bounded
             driver.get(server.url)
-        assert _wait(lambda: driver.execute_script(JS_CANVASES) >= 5, 20), "the plots did not render"
+        assert wait_until(lambda: driver.execute_script(JS_CANVASES) >= 5, 20), "the plots did not render"
         sent, lags = [], []
         for k, (msg, temp) in enumerate(_plant_frames(8)):
             msg.timestamp = time.time()
@@ -272,7 +265,7 @@ def test_headless_chromium_shows_the_bus_temperature_within_one_sample():
                 shown.append(v)
                 return v == want
 
-            assert _wait(current, 10), f"sample {k // 2}: the page shows {shown[-1]}, the bus carried {want}"
+            assert wait_until(current, 10), f"sample {k // 2}: the page shows {shown[-1]}, the bus carried {want}"
             lags.append(time.monotonic() - t_sent)
             # within one sample: while it waited, the page showed this sample or the one before
             assert set(shown) <= allowed, (k, want, set(shown))
@@ -292,7 +285,7 @@ def test_headless_chromium_shows_the_bus_temperature_within_one_sample():
         sent_s = time.monotonic() - start
         decoded_then = state.frames - before
         last = f"{burst[-5][1]:.2f}"
-        assert _wait(lambda: driver.execute_script(JS_TEXT, "#module-temp-c") == last, 20), "fell behind"
+        assert wait_until(lambda: driver.execute_script(JS_TEXT, "#module-temp-c") == last, 20), "fell behind"
         caught_up_s = time.monotonic() - start - sent_s
         print(f"page {time.monotonic() - t0:.1f} s, display lag per sample max {max(lags):.2f} s "
               f"(refresh {1000 * 0.2:.0f} ms); {len(burst)} frames of a 10x rig sent in {sent_s:.2f} s, "

@@ -32,15 +32,19 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module", autouse=True)
 def vm_ready() -> None:
-    proc = subprocess.run([str(SETUP)], capture_output=True, text=True, timeout=900)
+    proc = subprocess.run([str(SETUP)], capture_output=True, text=True, timeout=budget(900))
     assert proc.returncode == 0, f"{SETUP} failed:\n{proc.stdout}\n{proc.stderr}"
 
 
-def run_vm(*cmd: str, timeout_s: int = 120, env: dict | None = None, cwd: Path = ROOT,
+def run_vm(*cmd: str, timeout_s: float = 120, env: dict | None = None, cwd: Path = ROOT,
            runner_args: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """The command in the VM; ``timeout_s`` in reference seconds, scaled by the host's speed now
+    (tests/_shared.budget) into vcan-vm's --timeout (``runner_args`` may set its own) and ours:
+    qemu is killed 60 s after that, boot and set-up are in the last term."""
+    inner_s = max(1, round(budget(timeout_s)))
     return subprocess.run(
-        [str(RUNNER), *runner_args, "--", *cmd], capture_output=True, text=True, cwd=cwd,
-        env=env, timeout=timeout_s + 90, stdin=subprocess.DEVNULL,
+        [str(RUNNER), "--timeout", str(inner_s), *runner_args, "--", *cmd], capture_output=True, text=True,
+        cwd=cwd, env=env, timeout=inner_s + 60 + budget(30), stdin=subprocess.DEVNULL,
     )
 
 
@@ -102,10 +106,10 @@ VCANVM_GUEST= "$1" --quiet; echo "host_has_vcan_rc=$?"
 
 # Echo process: answers every PING (0x100) with a PONG (0x101) carrying the same data, until STOP.
 ECHO_PY = r"""
-import json, time, can
+import json, sys, time, can
 bus = can.Bus(interface="socketcan", channel="vcan0")
 n, max_skew_s, last_ts, backwards, channel = 0, 0.0, 0.0, 0, None
-deadline = time.monotonic() + 150
+deadline = time.monotonic() + float(sys.argv[1])          # 150 reference seconds, scaled by the host
 while time.monotonic() < deadline:
     m = bus.recv(timeout=1.0)
     if m is None or m.arbitration_id not in (0x100, 0x7FF):
@@ -140,7 +144,7 @@ def ping(data, wait_s):
             echo = m if m.arbitration_id == 0x101 else echo
     return own, echo
 warmups = 0
-while warmups < 100 and ping(b"warm%03d" % warmups, 0.5)[1] is None:  # echo still starting
+while warmups < 100 and ping(b"warm%03d" % warmups, wait_s / 2)[1] is None:  # echo still starting
     warmups += 1
 rtt_s, lost = [], 0
 for seq in range(n_frames):
@@ -159,12 +163,13 @@ print("PING " + json.dumps({"sent": n_frames, "lost": lost, "warmups": warmups, 
 def test_python_can_round_trip_between_two_processes() -> None:
     """Two python-can processes on socketcan vcan0: 500 ping-pongs, none lost, bus timestamps sane.
     A ping waits 1 s for its pong on the idle reference host, scaled by the speed now (make test at
-    host load 6-9 once counted a pong that came after a fixed 1 s as lost: 501 echoed, 1 lost)."""
+    host load 6-9 once counted a pong that came after a fixed 1 s as lost: 501 echoed, 1 lost);
+    the latency bounds (skew, round trip) likewise."""
     n_frames = 500
     env = dict(os.environ, VM_ECHO_PY=ECHO_PY, VM_PING_PY=PING_PY, VM_PY=sys.executable)
     # Results go to files first so the two processes' output cannot interleave on the console.
     script = (
-        '"$VM_PY" -c "$VM_ECHO_PY" > /run/echo.out 2>&1 & e=$!; '
+        f'"$VM_PY" -c "$VM_ECHO_PY" {budget(150):.0f} > /run/echo.out 2>&1 & e=$!; '
         f'"$VM_PY" -c "$VM_PING_PY" {n_frames} {budget(1.0):.1f} > /run/ping.out 2>&1; p=$?; wait $e; e=$?; '
         'cat /run/echo.out /run/ping.out; exit $((p + e))'
     )
@@ -181,9 +186,9 @@ def test_python_can_round_trip_between_two_processes() -> None:
     assert n_frames <= echo["echoed"] <= n_frames + ping["warmups"] + 1
     assert echo["channel"] == "vcan0" and echo["backwards"] == 0
     # Bus timestamps are the kernel's wall-clock receive times: close to time.time() at recv().
-    assert echo["max_skew_s"] < 1.0
+    assert echo["max_skew_s"] < budget(1.0)
     p50_s, p99_s = rtt_s[len(rtt_s) // 2], rtt_s[int(0.99 * len(rtt_s))]
-    assert 0.0 < rtt_s[0] <= p50_s <= p99_s < 0.5
+    assert 0.0 < rtt_s[0] <= p50_s <= p99_s < budget(0.5)
     print(f"\nvcan-vm python-can round trip over {n_frames} frames: p50 {p50_s * 1e3:.2f} ms, "
           f"p99 {p99_s * 1e3:.2f} ms, max {rtt_s[-1] * 1e3:.2f} ms; wall {wall_s:.1f} s")
 
@@ -195,8 +200,8 @@ def test_inner_timeout_stops_the_command_and_exits_124() -> None:
     elapsed_s = time.monotonic() - started
     assert proc.returncode == 124, describe(proc)
     assert "started" in proc.stdout and "timed out after 2 s" in proc.stderr, describe(proc)
-    # 2 s budget + 5 s TERM-to-KILL grace + boot; far below the outer 62 s kill of qemu.
-    assert elapsed_s < 40, f"took {elapsed_s:.1f} s"
+    # 2 s budget + 5 s TERM-to-KILL grace + boot (reference seconds, scaled); below the outer 62 s kill of qemu.
+    assert elapsed_s < min(budget(40), 62), f"took {elapsed_s:.1f} s"
 
 
 def test_missing_setup_and_bad_arguments_exit_2_with_a_hint(tmp_path: Path) -> None:
@@ -230,9 +235,9 @@ def test_pytest_vcan_runs_only_vcan_marked_tests_where_vcan0_exists() -> None:
     try:
         (folder / "test_inside_vm.py").write_text(INSIDE_TESTS)
         proc = subprocess.run(
-            [str(ROOT / "launch_scripts" / "vm" / "pytest-vcan"), "--timeout", "120",
+            [str(ROOT / "launch_scripts" / "vm" / "pytest-vcan"), "--timeout", f"{budget(120):.0f}",
              str(folder / "test_inside_vm.py"), "-q", "-p", "no:cacheprovider"],
-            capture_output=True, text=True, cwd=ROOT, timeout=240, stdin=subprocess.DEVNULL,
+            capture_output=True, text=True, cwd=ROOT, timeout=budget(240), stdin=subprocess.DEVNULL,
             env=dict(os.environ, BTMS_PYTHON=sys.executable),
         )
     finally:

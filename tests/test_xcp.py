@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_rig_virtual import RTF, node_file, rig, trip_csv_for, write_scenario  # noqa: F401
+from _shared import budget
+from test_rig_virtual import node_file, rig, trip_csv_for, write_scenario  # noqa: F401
 
 from btms_hil.scenario import load_scenario
 from ecu_ctrl.node import EcuNode, build_application
@@ -118,17 +119,18 @@ def test_pyxcp_example_calibrates_the_running_ecu(tmp_path, rig):  # noqa: F811
     spec.loader.exec_module(ex)
     scn = load_scenario(write_scenario(tmp_path, duration_s=120.0, initial_temp_c=34.0))
     f = node_file(scn, rig)
-    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=RTF,
+    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=scn.rig.realtime_factor,
                   out_dir=tmp_path / "ecu")
     objects = ex.read_a2l(tmp_path / "ecu" / "ecu.a2l")            # written when the node attached XCP
     plant = build_node(f, rig.bus(), out_dir=tmp_path / "plant")
     rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     rig.start(plant.run)
-    time.sleep(0.4)                                                 # ~4 s of plant time, fan off
+    rtf = scn.rig.realtime_factor
+    time.sleep(4.0 / rtf)                                           # ~4 s of plant time, fan off
     res = ex.run(rig.bus(), objects, on_temp_c=33.5, bad_on_temp_c=95.0, reads=3, period_s=0.15, daq_after=2,
-                 sample_s=1.0 / RTF)
-    time.sleep(0.5)
+                 sample_s=1.0 / rtf)
+    time.sleep(5.0 / rtf)
     reads = res["reads"]
     assert all(math.isfinite(r["turnaround_s"]) and 0 < r["turnaround_s"] < 1 for r in reads)
     assert reads[0]["plant_time_s"] < reads[-1]["plant_time_s"]    # live values, one sample apart or more
@@ -261,18 +263,18 @@ def test_view_xcp_panel_measures_and_calibrates_the_running_ecu(tmp_path, rig): 
 
     scn = load_scenario(write_scenario(tmp_path, duration_s=120.0, initial_temp_c=34.0))
     f = node_file(scn, rig)
-    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=RTF)
+    ecu = EcuNode(rig.bus(), build_application(f, trip_csv_for(scn, tmp_path)), realtime_factor=scn.rig.realtime_factor)
     plant = build_node(f, rig.bus())
     rig.start(ecu.run)
-    assert ecu.ready.wait(10)
+    assert ecu.ready.wait(budget(10))
     rig.start(plant.run)
     panel = XcpPanel(rig.bus(), poll_s=0.05).start()
     try:
         doc = Document()
-        build_document(doc, ViewState(RTF, source="test"), xcp=panel)
+        build_document(doc, ViewState(scn.rig.realtime_factor, source="test"), xcp=panel)
         spin, button = doc.select_one({"name": "xcp-cal-value"}), doc.select_one({"name": "xcp-write"})
         assert (spin.low, spin.high) == (-40.0, 80.0)                 # the A2L's limits
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + budget(5)
         while panel.latest.get("plant_time_s", 0) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         turnarounds = {struct.unpack("<f", struct.pack("<f", r["turnaround_s"]))[0] for r in ecu.rows}
@@ -283,8 +285,8 @@ def test_view_xcp_panel_measures_and_calibrates_the_running_ecu(tmp_path, rig): 
         spin.value = 95.0
         button._trigger_event(ButtonClick(button))
         assert "refused: ERR_OUT_OF_RANGE" in panel.verdict
-        time.sleep(0.3)                                               # three samples at 10x
-        deadline = time.monotonic() + 2
+        time.sleep(3.0 / scn.rig.realtime_factor)                     # three samples
+        deadline = time.monotonic() + budget(2)
         while panel.latest.get("thermostat_on_temp_c") != 33.5 and time.monotonic() < deadline:
             time.sleep(0.05)
         html = "".join(m.text for m in doc.select({"type": Div}))

@@ -208,7 +208,12 @@ main() {
     # Smoke boot: every module loads, the shares mount, vcan0 comes up, the status comes back.
     local t0 out
     t0=$(date +%s%N)
-    if ! out="$("$PROJECT_DIR/launch_scripts/vcan-vm" --timeout 60 -- /bin/sh -c 'test -e /sys/class/net/vcan0 && echo vcan0-ok' 2>&1)" \
+    # the smoke boot's budget: 60 s on the idle reference machine, scaled by the speed now when the
+    # project's python is there (tests/_shared.py), else 3x (a busy host boots the guest slower)
+    local boot_s=180
+    [ -x "$PROJECT_DIR/.venv/bin/python" ] && boot_s="$("$PROJECT_DIR/.venv/bin/python" "$PROJECT_DIR/tests/_shared.py" 60 \
+        2>/dev/null || echo 180)"
+    if ! out="$("$PROJECT_DIR/launch_scripts/vcan-vm" --timeout "$boot_s" -- /bin/sh -c 'test -e /sys/class/net/vcan0 && echo vcan0-ok' 2>&1)" \
         || ! grep -q vcan0-ok <<< "$out"; then
         rm -f "$stamp"
         echo "$out" >&2
