@@ -64,7 +64,7 @@ METRICS = {
     "cmd_conflicts": "sequence conflicts on ECU_FAN_COMMAND at the plant",
     "conflict_detect_s": "from the first spoofed frame to the plant's conflict flag [s, bus time x real-time factor]",
     "foreign_command_s": "plant time applying a command the ECU did not send (a spoofed one) [s]",
-    "restart_first_frame_accepted": "1 if the plant applied the restarted ECU's first command",
+    "restart_first_frame_accepted": "1 if the plant's receiver accepted the restarted ECU's first command frame",
     "mil_hil_max_temp_diff_k": "max |T_HIL - T_MIL| on the controller's sample grid [K]",
     "dtcs_confirmed": "confirmed DTCs in the ECU's fault memory at the end (ecu_dtc.json, docs/diagnostics.md)",
 }
@@ -215,14 +215,9 @@ def metrics(scn, out: Path, run: dict) -> dict:
                    and abs(p["fan_velocity_mps"][i] - ecu_fan[int(cs[i])]) > 0.05 for i in range(t.size - 1)]
         m["foreign_command_s"] = float(sum(foreign) * ROW_S)
     restarts = run.get("faults", {}).get("restarts", [])
-    if any(isinstance(f, RestartFault) for f in faults) and restarts and "started_s" in restarts[-1]:
-        e = read_csv(out / "ecu.csv")
-        first_step = int(e["step"][0]) if e.get("step") is not None and e["step"].size else -1
-        # the restarted ECU's commands are the steps from its first sample on (plant time only grows;
-        # the killed ECU's are all earlier): no launcher clock, which lags the plant in a slow guest
-        late = p["cmd_step"]
-        late = late[np.isfinite(late) & (late >= max(first_step, 0))]
-        m["restart_first_frame_accepted"] = float(late.size > 0 and int(late[0]) == first_step)
+    ecu_restarts = [f for f in faults if isinstance(f, RestartFault) and f.node == "ecu"]
+    if ecu_restarts and restarts and "started_s" in restarts[-1]:
+        m["restart_first_frame_accepted"] = _first_command_accepted(out, ecu_restarts[0].start_s)
     if (out / "ecu_dtc.json").exists():          # the ECU's fault memory (UDS, docs/diagnostics.md)
         confirmed = confirmed_dtcs(_read(out, "ecu_dtc.json"))
         m["dtcs_confirmed"] = float(len(confirmed))
@@ -231,6 +226,24 @@ def metrics(scn, out: Path, run: dict) -> dict:
     if cmp:
         m["mil_hil_max_temp_diff_k"] = float(cmp["max_abs_temp_diff_k"])
     return m
+
+
+def _first_command_accepted(out: Path, kill_s: float) -> float:
+    """1.0 if the plant's receiver took the restarted ECU's first ECU_FAN_COMMAND (its counter
+    starts at 0) as the message's re-initialisation after the timeout -- its first E2E transition
+    after the kill at plant time ``kill_s`` -- rather than checking it against the dead ECU's
+    counter (issue 13: rejected, a resynchronisation one frame later).  Judged on the receiver's
+    own log (plant_events.csv), not on the command the plant applied: the plant applies the newest
+    valid command at each step, so a first command that reaches it a whole sample late, just
+    before the next one, is accepted and at once superseded (seen in the VM beside two CPU
+    burners: first command step 14, first applied 15)."""
+    path = out / "plant_events.csv"
+    if not path.exists():
+        return math.nan
+    _, rows = read_rows(path)
+    after = [r for r in rows if r["source"] == "ECU_FAN_COMMAND" and float(r["plant_time_s"]) >= kill_s
+             and r["event"] in ("initial", "reinit", "resync")]
+    return float(bool(after) and after[0]["event"] == "reinit" and after[0]["detail"].startswith("counter 0 "))
 
 
 def _first_fault_time(out: Path, kind: str) -> float | None:

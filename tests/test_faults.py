@@ -25,6 +25,7 @@ from xml.etree import ElementTree as ET
 import can
 import numpy as np
 import pytest
+from _shared import budget, pace, scaled_realtime_factor
 
 from btms_hil import testcase
 from btms_hil.faults import Gateway, parse_faults
@@ -238,7 +239,7 @@ def test_packaged_fault_suite_in_process_passes_with_its_verdicts(tmp_path, slow
     cycle, ECU restart accepted from its first frame, a stuck measurement -> degraded commands,
     not silence)."""
     out = tmp_path / "suite"
-    rtf = max(1.0, 8.0 / slowdown)
+    rtf = max(1.0, scaled_realtime_factor(8.0, now=slowdown))
     rc = testcase.main(["--suite", "--realtime-factor", f"{rtf:.2f}", "--duration", "40", "--out", str(out), "--quiet"])
     res = json.loads((out / "results.json").read_text())
     load = os.getloadavg()[0]
@@ -333,12 +334,12 @@ def test_ecu_process_writes_its_summary_on_sigterm(tmp_path):
     out = tmp_path / "ecu"
     proc = subprocess.Popen([sys.executable, "-m", "ecu_ctrl.node", str(scn), "--out", str(out)], cwd=ROOT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stderr=subprocess.PIPE, text=True)
-    end = time.time() + 60
+    end = time.time() + budget(60)
     while not (out / "ecu.ready").exists() and time.time() < end and proc.poll() is None:
         time.sleep(0.05)
     assert (out / "ecu.ready").exists()
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(30) == 0
+    assert proc.wait(budget(30)) == 0
     summary = json.loads((out / "ecu_summary.json").read_text())
     assert summary["steps"] == 0 and "receive" in summary and summary["wall_s"] > 0
 
@@ -348,8 +349,6 @@ def test_a_restarts_spare_prepares_ahead_and_joins_the_bus_only_when_released(tm
     ECU process imports, validates and builds its application, touches ecu.held and waits before
     the bus; released by start(), it joins the bus (ecu.ready) and runs; a spare whose stdin
     closes (its launcher gone) exits 0 without touching the bus."""
-    from _shared import budget
-
     from btms_hil.launch import ProcessNode, _python_env, _wait_ready
 
     scn = tmp_path / "s.yaml"
@@ -383,10 +382,14 @@ def test_a_restarts_spare_prepares_ahead_and_joins_the_bus_only_when_released(tm
 # ------------------------------------------------------------------ SocketCAN (VM): kill -9
 
 def _bus_log(path: Path, name: str) -> list[dict]:
+    return [v for _, v in _bus_log_stamped(path, name)]
+
+
+def _bus_log_stamped(path: Path, name: str) -> list[tuple[float, dict]]:
     from dbc import load_database
 
     msg = load_database().get_message_by_name(name)
-    return [msg.decode(m.data) for m in can.LogReader(str(path)) if m.arbitration_id == msg.frame_id]
+    return [(m.timestamp, msg.decode(m.data)) for m in can.LogReader(str(path)) if m.arbitration_id == msg.frame_id]
 
 
 @pytest.mark.vcan
@@ -416,20 +419,32 @@ def test_vcan_kill_9_and_restart_of_the_ecu_process_through_the_gateway(tmp_path
     run = record_hil(scn, out, progress=False)
     m = metrics(scn, out, run)
     assert m["cmd_rejects"] == 0, m
-    # the plant applied the first command of the new ECU that reached its bus (the recorder's log on
-    # vcan0, the plant's side of the gateway): accepted from its first frame, INITIAL after the timeout
+    # the new ECU's commands on the plant's bus (the recorder's log on vcan0, the plant's side of the
+    # gateway): its first frame accepted, INITIAL after the timeout (the plant's receiver re-initialised
+    # on it, testcase.metrics), not checked against the dead ECU's counter
     from btms_hil.report import read_csv
     steps_new = read_csv(out / "ecu.csv")["step"]
     assert steps_new.size, f"the restarted ECU never sampled in {scn.duration_s} s: {run.get('faults')}"
     first_step = int(steps_new[0])
-    on_bus = [int(v["ControlStep"]) for v in _bus_log(out / "bus.log", "ECU_FAN_COMMAND")]
-    new_on_bus = [k for k in on_bus if k >= first_step]
+    new = [(t, v) for t, v in _bus_log_stamped(out / "bus.log", "ECU_FAN_COMMAND") if v["ControlStep"] >= first_step]
+    new_on_bus = [int(v["ControlStep"]) for _, v in new]
     applied = read_csv(out / "plant.csv")["cmd_step"]
     applied = [int(k) for k in applied[np.isfinite(applied) & (applied >= first_step)]]
-    why = (f"new ECU's first step {first_step}, its first steps on the plant's bus {new_on_bus[:3]}, "
-           f"first applied {applied[:3]}, restarts {run.get('faults', {}).get('restarts')}, duration {scn.duration_s}")
-    assert new_on_bus and applied and applied[0] == new_on_bus[0], why
+    next_status = [t for t, v in _bus_log_stamped(out / "bus.log", "PLANT_STATUS")
+                   if new_on_bus and abs(v["PlantTime"] - (new_on_bus[0] + 1) * scn.command_period_s) < 1e-3]
+    late_s = new[0][0] - next_status[0] if new and next_status else math.nan
+    why = (f"new ECU's first step {first_step}, its first steps on the plant's bus {new_on_bus[:3]} (the first "
+           f"{late_s:+.3f} s after the next sample's PLANT_STATUS), first applied {applied[:3]}, "
+           f"restarts {run.get('faults', {}).get('restarts')}, duration {scn.duration_s}")
+    assert new_on_bus and applied, why
     assert m["restart_first_frame_accepted"] == float(new_on_bus[0] == first_step), why
+    # the plant applies the newest valid command at each of its steps: the first one, unless it reached
+    # the plant's bus only after the next sample's PLANT_STATUS had left (a whole sample late: the fresh
+    # process's first sample in the loaded guest), when the next command supersedes it in the same
+    # plant step (seen beside two CPU burners: first on the bus 14, first applied 15). One plant step
+    # of slack: the plant reads its queue at a step's start and sends PLANT_STATUS a little later.
+    step_wall_s = scn.plant.step_s / scn.rig.realtime_factor
+    assert applied[0] == new_on_bus[0] or (applied[0] == new_on_bus[1] and late_s > -step_wall_s), why
     # 3 command periods after the last accepted command, which may be the sample at the kill instant
     # (its command left before the SIGKILL, late by the guest's round trip)
     assert 2.0 <= m["safe_within_cycles"] <= 4.2, (why, {k: v for k, v in m.items() if v == v})
@@ -528,22 +543,28 @@ def test_ecu_flags_a_plant_time_outside_the_trip_prediction():
     app = EcuApplication.from_spec(spec, None, PerfectPreview([0, 1, 2, 3, 4, 5], [10.0] * 6))
     ch = f"prev-{uuid.uuid4().hex[:8]}"
     ecu_bus, plant_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    node = EcuNode(ecu_bus, app, realtime_factor=10.0, echo_events=False)
+    # 10x on the idle reference host, slower on a busier one: this thread is the plant, its frames
+    # 100 ms of plant time apart; a starved sleep at a fixed 10x timed the measurement out
+    rtf = scaled_realtime_factor(10.0)
+    node = EcuNode(ecu_bus, app, realtime_factor=rtf, echo_events=False)
     stop = threading.Event()
     th = threading.Thread(target=node.run, args=(stop,), daemon=True)
     th.start()
     try:
-        assert node.ready.wait(10)
+        assert node.ready.wait(budget(10))
         pk = Packer("PLANT")
-        for i in range(40, 81):                 # plant time 4.0 .. 8.0 s
+        t0 = time.monotonic()
+        for i in range(40, 81):                 # plant time 4.0 .. 8.0 s, paced on a schedule (no drift)
             plant_bus.send(_meas(pk, 35.0))
             plant_bus.send(pk.pack("PLANT_STATUS", PlantTime=i / 10, FanVelocityApplied=0.0, SafeFanActive=0,
                                    CmdTimeoutActive=0).to_message())
+            pace(t0, i - 39, 0.1 / rtf)
+        end = time.monotonic() + budget(1.0)     # the last sample's step (~1 ms here) is in ecu.rows
+        while len(node.rows) < 5 and time.monotonic() < end:
             time.sleep(0.01)
-        time.sleep(0.1)
     finally:
         stop.set()
-        th.join(10)
+        th.join(budget(10))
         ecu_bus.shutdown()
         plant_bus.shutdown()
     assert sorted(r["step"] for r in node.rows) == [4, 5, 6, 7, 8]
@@ -585,14 +606,14 @@ def test_ecu_loop_stops_on_a_signal_whose_handler_outlasts_the_wait():
             timer = threading.Timer(delay_s, os.kill, (os.getpid(), signal.SIGUSR1))
             t0 = time.monotonic()
             timer.start()
-            signal.alarm(5)
+            signal.alarm(max(5, round(budget(5))))   # reference seconds, scaled by the speed now
             try:
                 node.run(stop)
             finally:
                 signal.alarm(0)
                 timer.cancel()
                 bus.shutdown()
-            assert stop.is_set() and time.monotonic() - t0 < 4.0
+            assert stop.is_set() and time.monotonic() - t0 < budget(4.0)
     finally:
         signal.signal(signal.SIGUSR1, old[0])
         signal.signal(signal.SIGALRM, old[1])
