@@ -42,15 +42,18 @@ def _calibrate() -> float:
     return sum(_workload() for _ in range(5)) / 5 / REFERENCE_S
 
 
-_calibration: tuple[float, float] | None = None      # (monotonic time measured, value)
+_calibration: tuple[float, float, float] | None = None      # (monotonic time measured, value, its cost in s)
 
 
-def refresh_calibration(max_age_s: float = CALIBRATION_TTL_S) -> float:
-    """The calibration, timed again if it is older than ``max_age_s`` (or was never timed)."""
+def refresh_calibration(max_age_s: float = CALIBRATION_TTL_S, *, force: bool = False) -> float:
+    """The calibration, timed again (``force``, or) if it is older than ``max_age_s`` and than 100
+    times what it cost (at most 1 % of the run: ~0.1 s every 30 s here, ~2 s every 200 s in the VM
+    guest)."""
     global _calibration
     now = time.monotonic()
-    if _calibration is None or now - _calibration[0] > max_age_s:
-        _calibration = (now, _calibrate())
+    if force or _calibration is None or now - _calibration[0] > max(max_age_s, 100 * _calibration[2]):
+        value = _calibrate()
+        _calibration = (now, value, time.monotonic() - now)
     return _calibration[1]
 
 
@@ -78,7 +81,7 @@ def slowdown_now() -> float:
     env = os.environ.get("BTMS_TEST_SLOWDOWN")
     if env:
         return max(1.0, float(env))
-    return max(1.0, refresh_calibration(0.0), load_per_cpu())
+    return max(1.0, refresh_calibration(force=True), load_per_cpu())
 
 
 #: the guest slowdown at which the vcan tests' rig runs (0.1 s plant step) go at 1x: the idle VM

@@ -14,7 +14,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from _shared import budget
+from _shared import budget, scaled_realtime_factor
 
 from btms_schema import ConfigError
 from dbc.buslog import FORMATS, check_bus_log_path, export_mdf, open_bus_logger
@@ -27,7 +27,7 @@ cycle: udds
 duration_s: 20
 plant: {model: high_fidelity, initial_temp_c: 34.5, initial_soc: 0.85, step_s: 0.01}
 controller: {type: rule_based, v_max_mps: 24.0}
-rig: {interface: socketcan, channel: vcan0, realtime_factor: 20.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: RTF}
 """
 
 #: the channel each format reads back for a frame written on 'vcan0' (the binary and
@@ -39,14 +39,15 @@ CHANNEL_BACK = {".log": "vcan0", ".asc": 0, ".blf": 0, ".trc": 1, ".mf4": 0, ".d
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("buslog")
-    (d / "buslog.yaml").write_text(SCENARIO)
+    rtf = scaled_realtime_factor(20.0)          # 20x on the idle reference host, slower on a busier one
+    (d / "buslog.yaml").write_text(SCENARIO.replace("RTF", str(rtf)))
     out = d / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(d / "buslog.yaml"), "--in-process",
                         "--out", str(out)], capture_output=True, text=True, timeout=budget(300))
     assert r.returncode in (0, 4), r.stderr[-2000:]      # 4: complete but INVALID (a loaded host): the log is whole
     frames = list(can.LogReader(str(out / "bus.log")))
     assert len(frames) > 500
-    return out, frames
+    return out, frames, rtf
 
 
 def _needs(suffix):
@@ -57,7 +58,7 @@ def _needs(suffix):
 @pytest.mark.parametrize("suffix", list(FORMATS))
 def test_each_format_round_trips_the_frames(run, tmp_path, suffix):
     _needs(suffix)
-    _, frames = run
+    _, frames, _ = run
     assert frames[0].channel == "vcan0"      # the in-process bus carries the scenario's channel name
     path = tmp_path / f"bus{suffix}"
     with open_bus_logger(path, "vcan0") as log:
@@ -84,7 +85,7 @@ def test_each_format_round_trips_the_frames(run, tmp_path, suffix):
     print(f"{suffix}: {len(back)} frames, max |dt| = {err:.3g} s")
     assert err < 1e-6
     # the rig's own report check (hil.write_report) reads every format like the candump log
-    src, got = check_log(run[0] / "bus.log", realtime_factor=20.0), check_log(path, realtime_factor=20.0)
+    src, got = check_log(run[0] / "bus.log", realtime_factor=run[2]), check_log(path, realtime_factor=run[2])
     assert got.frames == src.frames and got.ok == src.ok and got.problems() == src.problems()
 
 
@@ -111,7 +112,7 @@ def test_mf4_needs_the_channel_stamp(run, tmp_path):
     """Baseline of the channel stamp: the in-process bus name written as is does not fit
     MF4's bus-channel byte once its trailing digits exceed 255 (the issue's OverflowError)."""
     pytest.importorskip("asammdf")
-    _, frames = run
+    _, frames, _ = run
     msg = can.Message(timestamp=frames[0].timestamp, arbitration_id=frames[0].arbitration_id,
                       data=frames[0].data, is_extended_id=False, channel="btms-hil-6349-820d6900")
     with pytest.raises(OverflowError):
@@ -125,7 +126,7 @@ def test_mf4_needs_the_channel_stamp(run, tmp_path):
 
 def test_export_mdf_decodes_every_signal_with_its_unit(run, tmp_path):
     asammdf = pytest.importorskip("asammdf")
-    out_dir, frames = run
+    out_dir, frames, _ = run
     res = export_mdf(out_dir, tmp_path / "signals.mf4")
     assert res["frames"] == len(frames)
     db = cantools.database.load_file(str(DEFAULT_DBC_PATH))

@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from _shared import budget
+from _shared import budget, scaled_realtime_factor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -14,8 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_demo_shows_hil_mil_and_the_thermostat(tmp_path):
     src = (ROOT / "btms_hil" / "scenarios" / "demo.yaml").read_text()
     scn = tmp_path / "demo.yaml"
+    rtf = scaled_realtime_factor(20.0)          # 20x on the idle reference host, slower on a busier one
     scn.write_text(src.replace("duration_s: 300", "duration_s: 40").replace("realtime_factor: 1.0",
-                                                                              "realtime_factor: 20"))
+                                                                              f"realtime_factor: {rtf}"))
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.demo", "--in-process", "--scenario", str(scn), "--out",
                         str(out)], cwd=ROOT, capture_output=True, text=True, timeout=budget(600))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _shared import btms
+from _shared import btms, scaled_realtime_factor
 
 from ecu_ctrl.control_model import temp_rate
 from ecu_ctrl.identification import simulate_recording
@@ -36,7 +36,7 @@ cycle: udds
 duration_s: 900
 plant: {model: high_fidelity, parameters: public, initial_temp_c: 34.5, initial_soc: 0.85, step_s: 0.1}
 controller: {type: rule_based, v_max_mps: 24.0}
-rig: {interface: socketcan, channel: vcan0, realtime_factor: 50.0}
+rig: {interface: socketcan, channel: vcan0, realtime_factor: RTF}
 """
 #: half a DBC step (dbc/btms.dbc scale / 2) per decoded column
 HALF_STEP = {"module_temp_c": 0.005, "inlet_temp_c": 0.005, "current_a": 0.01, "velocity_mps": 0.005}
@@ -57,7 +57,8 @@ def _csv_half_digit(x: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("identify_buslog")
-    (d / "scn.yaml").write_text(SCENARIO)
+    # 50x on the idle reference host, slower on a busier one (the identification is in plant time)
+    (d / "scn.yaml").write_text(SCENARIO.replace("RTF", str(scaled_realtime_factor(50.0))))
     out = d / "run"
     r = _btms("hil", d / "scn.yaml", "--in-process", "--quiet", "--out", out)
     assert r.returncode in (0, 4), r.stderr      # 4: complete but INVALID (a loaded host): the recording is whole

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from _shared import budget
+from _shared import budget, scaled_realtime_factor
 
 from btms_hil.netns import netns_argv, run_group, unavailable
 
@@ -92,7 +92,7 @@ def test_udp_multicast_between_processes_stays_in_the_namespace(netns_ok, tmp_pa
     host_before = _host_tx()
     wait_s = budget(20.0)
     r = subprocess.run(netns_argv([sys.executable, str(script), group, str(port), str(N_FRAMES), str(wait_s)]),
-                       capture_output=True, text=True, timeout=120 + 3 * wait_s, cwd=ROOT)
+                       capture_output=True, text=True, timeout=budget(120) + 3 * wait_s, cwd=ROOT)
     host_sent = _host_tx() - host_before
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
@@ -122,8 +122,9 @@ def test_hil_netns_runs_plant_and_ecu_as_two_processes_on_udp_multicast(tmp_path
     import json
 
     scn = tmp_path / "ns.yaml"
+    rtf = scaled_realtime_factor(10.0)          # 10x on the idle reference host, slower on a busier one
     scn.write_text("name: ns\ncycle: udds\nduration_s: 20\nplant: {initial_temp_c: 35.3, step_s: 0.01}\n"
-                   "controller: {type: pid, setpoint_c: 35.0}\nrig: {realtime_factor: 10}\n")
+                   f"controller: {{type: pid, setpoint_c: 35.0}}\nrig: {{realtime_factor: {rtf}}}\n")
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(scn), "--netns", "--out", str(out),
                         "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=budget(300))

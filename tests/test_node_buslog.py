@@ -20,7 +20,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from _shared import budget, slowdown
+from _shared import budget, scaled_realtime_factor, slowdown
 
 from btms_hil.hil import UDP_GROUP, read_csv
 from btms_hil.netns import netns_argv, unavailable
@@ -34,7 +34,7 @@ cycle: udds
 duration_s: 30
 plant: {{initial_temp_c: 35.3, step_s: 0.01}}
 controller: {{type: rule_based, v_max_mps: 24.0}}
-rig: {{interface: udp_multicast, channel: "{UDP_GROUP}", realtime_factor: 10}}
+rig: {{interface: udp_multicast, channel: "{UDP_GROUP}", realtime_factor: RTF}}
 """
 
 #: inside the namespace: the ECU, once it is on the bus the plant, then SIGINT the ECU
@@ -62,7 +62,8 @@ def nodes(tmp_path_factory):
     if why:
         pytest.skip(why)
     d = tmp_path_factory.mktemp("nodelog")
-    (d / "s.yaml").write_text(SCENARIO)
+    # 10x on the idle reference host, slower on a busier one
+    (d / "s.yaml").write_text(SCENARIO.replace("RTF", str(scaled_realtime_factor(10.0))))
     (d / "inside.py").write_text(INSIDE)
     argv = [sys.executable, str(d / "inside.py"), str(d / "s.yaml"), str(d), str(slowdown())]
     r = subprocess.run(netns_argv(argv), cwd=ROOT, capture_output=True, text=True, timeout=budget(300))
@@ -129,7 +130,7 @@ def test_ecu_log_holds_its_commands_as_in_its_csv_and_what_the_plant_sent(nodes)
 
 @pytest.mark.parametrize("node", ["plant_sim.node", "ecu_ctrl.node"])
 def test_a_bad_log_suffix_is_one_line_and_exit_2_before_anything_runs(node, tmp_path):
-    (tmp_path / "s.yaml").write_text(SCENARIO)
+    (tmp_path / "s.yaml").write_text(SCENARIO.replace("RTF", "10"))
     r = subprocess.run([sys.executable, "-m", node, str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"),
                         "--bus-log", str(tmp_path / "bus.txt")], cwd=ROOT, capture_output=True, text=True,
                        timeout=budget(60))
