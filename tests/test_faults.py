@@ -444,7 +444,7 @@ def test_vcan_kill_9_and_restart_of_the_ecu_process_through_the_gateway(tmp_path
     # plant step (seen beside two CPU burners: first on the bus 14, first applied 15). One plant step
     # of slack: the plant reads its queue at a step's start and sends PLANT_STATUS a little later.
     step_wall_s = scn.plant.step_s / scn.rig.realtime_factor
-    assert applied[0] == new_on_bus[0] or (applied[0] == new_on_bus[1] and late_s > -step_wall_s), why
+    assert applied[0] == new_on_bus[0] or (new_on_bus[1:2] == applied[:1] and late_s > -step_wall_s), why
     # 3 command periods after the last accepted command, which may be the sample at the kill instant
     # (its command left before the SIGKILL, late by the guest's round trip)
     assert 2.0 <= m["safe_within_cycles"] <= 4.2, (why, {k: v for k, v in m.items() if v == v})
