@@ -50,9 +50,23 @@ def run(tmp_path_factory):
     return out, frames, rtf
 
 
+def _asammdf():
+    """asammdf through the project's own switch (btms_schema.lazy_mdf hides it from python-can's
+    first import; dbc.buslog enables it for a .mf4): pytest.importorskip met that hidden entry and
+    skipped these three tests in every host suite run whose worker imported btms_schema before
+    python-can, although asammdf is installed. Skipped only where it is not installed."""
+    from btms_schema.lazy_mdf import enable_mf4
+
+    if not enable_mf4():
+        pytest.skip("asammdf is not installed (pip install 'btms-hil[mdf]')")
+    import asammdf
+
+    return asammdf
+
+
 def _needs(suffix):
     if suffix == ".mf4":
-        pytest.importorskip("asammdf")
+        _asammdf()
 
 
 @pytest.mark.parametrize("suffix", list(FORMATS))
@@ -111,7 +125,7 @@ def test_asc_keeps_a_frame_stamped_before_the_first_on_the_logs_time_base(tmp_pa
 def test_mf4_needs_the_channel_stamp(run, tmp_path):
     """Baseline of the channel stamp: the in-process bus name written as is does not fit
     MF4's bus-channel byte once its trailing digits exceed 255 (the issue's OverflowError)."""
-    pytest.importorskip("asammdf")
+    _asammdf()
     _, frames, _ = run
     msg = can.Message(timestamp=frames[0].timestamp, arbitration_id=frames[0].arbitration_id,
                       data=frames[0].data, is_extended_id=False, channel="btms-hil-6349-820d6900")
@@ -125,7 +139,7 @@ def test_mf4_needs_the_channel_stamp(run, tmp_path):
 
 
 def test_export_mdf_decodes_every_signal_with_its_unit(run, tmp_path):
-    asammdf = pytest.importorskip("asammdf")
+    asammdf = _asammdf()
     out_dir, frames, _ = run
     res = export_mdf(out_dir, tmp_path / "signals.mf4")
     assert res["frames"] == len(frames)
