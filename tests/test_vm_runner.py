@@ -59,6 +59,7 @@ def test_exit_status_cwd_env_and_shares() -> None:
     tag = uuid.uuid4().hex
     marker = "it's \"quoted\" $HOME `x`\nsecond line"
     project_file = ROOT / ".cache" / f"vm-test-{tag}"
+    project_file.parent.mkdir(exist_ok=True)     # a fresh clone has no .cache until make test makes it
     outside_file = Path("/var/tmp") / f"vm-test-{tag}"
     env = dict(os.environ, VM_TEST_MARKER=marker)
     script = (
