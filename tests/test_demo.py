@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _shared import budget, scaled_realtime_factor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -13,11 +14,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_demo_shows_hil_mil_and_the_thermostat(tmp_path):
     src = (ROOT / "btms_hil" / "scenarios" / "demo.yaml").read_text()
     scn = tmp_path / "demo.yaml"
+    rtf = scaled_realtime_factor(20.0)          # 20x on the idle reference host, slower on a busier one
     scn.write_text(src.replace("duration_s: 300", "duration_s: 40").replace("realtime_factor: 1.0",
-                                                                              "realtime_factor: 20"))
+                                                                              f"realtime_factor: {rtf}"))
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "btms_hil.demo", "--in-process", "--scenario", str(scn), "--out",
-                        str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+                        str(out)], cwd=ROOT, capture_output=True, text=True, timeout=budget(600))
     # exit 4: the HIL run completed but is INVALID (a loaded host): the demo still shows its comparison
     assert r.returncode in (0, 4), r.stderr[-2000:]
     assert ("demo: INVALID: " in r.stdout) == (r.returncode == 4)
