@@ -445,9 +445,20 @@ def test_vcan_kill_9_and_restart_of_the_ecu_process_through_the_gateway(tmp_path
     # of slack: the plant reads its queue at a step's start and sends PLANT_STATUS a little later.
     step_wall_s = scn.plant.step_s / scn.rig.realtime_factor
     assert applied[0] == new_on_bus[0] or (new_on_bus[1:2] == applied[:1] and late_s > -step_wall_s), why
-    # 3 command periods after the last accepted command, which may be the sample at the kill instant
-    # (its command left before the SIGKILL, late by the guest's round trip)
-    assert 2.0 <= m["safe_within_cycles"] <= 4.2, (why, {k: v for k, v in m.items() if v == v})
+    # safe within 3 command periods of the kill (plus the guest's round trip) ...
+    assert m["safe_within_cycles"] <= 4.2, (why, {k: v for k, v in m.items() if v == v})
+    # ... and 3 command periods after the last command the plant applied before it: the timeout runs
+    # from the last accepted command, which a loaded guest's ECU may have sent well before the kill
+    # (beside two CPU burners: safe 1.7 periods after the kill). Applied at the plant step after it
+    # was accepted, on the plant's row grid: 2..4.2 periods.
+    p = read_csv(out / "plant.csv")
+    t_p, k_p, safe_p = p["time_s"], p["cmd_step"], p["safe_fan_active"] == 1
+    t_safe = t_p[(t_p >= 8.0) & safe_p][0]
+    before_safe = (t_p < t_safe) & np.isfinite(k_p) & (k_p >= 0)
+    changed = np.flatnonzero(before_safe[1:] & (np.diff(k_p) != 0)) + 1
+    t_last_cmd = t_p[changed[-1]] if changed.size else math.nan
+    gap = (t_safe - t_last_cmd) / scn.command_period_s
+    assert 2.0 <= gap <= 4.2, (why, f"safe at {t_safe:g} s, last new command applied at {t_last_cmd:g} s")
     steps = [int(v["ControlStep"]) for v in _bus_log(out / "bus.log", "ECU_FAN_COMMAND")]
     before = [k for k in steps if k * scn.command_period_s < 8.0 + 1.0]
     rows = (out / "ecu.0" / "ecu.csv").read_text().splitlines()
