@@ -3,7 +3,7 @@
 Constant fan ('fan always on') and the Prius's rule-based thermostat (on at 35 degC, off at
 33 degC, thesis section 3.1.2); cabin air 25 degC, start 25 degC, SOC 0.85, 1 s plant step,
 each cycle in the energy management its packaged scenario runs (HV for Calgary-Vancouver and
-4xUS06, EV mode for UDDS; btms_hil.findings.THESIS_ENERGY_MANAGEMENT).  Each assertion is made
+4xUS06, EV mode for UDDS; btms_hil.plant_runs.THESIS_ENERGY_MANAGEMENT).  Each assertion is made
 against a baseline that must behave differently; where a finding does not reproduce the test
 asserts what the physics gives instead and says so (README, "Thesis findings").  Whole-cycle
 runs: slow.

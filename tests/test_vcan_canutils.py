@@ -345,7 +345,7 @@ def log_index(r: RigRun, t: float, ident: int, data: bytes) -> int:
 
 def test_candump_log_of_the_clean_run_decodes_with_valid_counters_crcs_and_cycles(run):
     """candump -L's record of the clean run (the plant's first frame to plant time CLEAN_END_S):
-    every frame of all 9 messages is known, has a valid CRC and a counter +1 mod 16
+    every frame of every E2E message of the DBC is known, has a valid CRC and a counter +1 mod 16
     (dbc.check_log: cantools decoding), the median cycle of each message is its DBC
     GenMsgCycleTime / real-time factor within 5 %, and no gap reaches 3 cycles (no receiver
     timed anything out).  No frame was lost by the third-party client: its count per plant
