@@ -10,6 +10,7 @@ import gc
 import math
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -37,7 +38,8 @@ def rt_priority_arg(text: str) -> int:
 
 def add_rt_priority(ap: argparse.ArgumentParser, who: str = "the loop") -> None:
     ap.add_argument("--rt-priority", type=rt_priority_arg, default=0, metavar="N",
-                    help=f"run {who} under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE)")
+                    help=f"run {who} under SCHED_FIFO priority N (1..99; needs root or CAP_SYS_NICE) and, "
+                         f"where it may (root), hold the CPUs' wake-up latency at 0 (/dev/cpu_dma_latency)")
 
 
 class PollingReader:
@@ -203,6 +205,29 @@ def set_realtime_priority(priority: int) -> None:
                           f"needs root or CAP_SYS_NICE (or run without --rt-priority)") from None
 
 
+@contextlib.contextmanager
+def cpu_latency_held(limit_us: int = 0):
+    """Hold the kernel's CPU wake-up latency limit (PM QoS, ``/dev/cpu_dma_latency``) at
+    ``limit_us`` while the loop runs, as cyclictest does: the idle CPUs then poll instead of
+    entering a halt/sleep state that a timer must wake them from (on this Firecracker VM the
+    ``haltpoll`` idle state hands the vCPU back to the hypervisor).  The limit lasts as long as
+    the file stays open.  Yields a dict saying whether it held (``held``, ``limit_us``) or why not
+    (no such device, not root): a run without it is still a run, its summary says which."""
+    report: dict = {"limit_us": int(limit_us)}
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as exc:
+        report.update(held=False, why=f"/dev/cpu_dma_latency: {exc.strerror}")
+        yield report
+        return
+    try:
+        os.write(fd, struct.pack("i", int(limit_us)))
+        report["held"] = True
+        yield report
+    finally:
+        os.close(fd)
+
+
 _gc_lock = threading.Lock()
 _gc_users = 0
 
@@ -238,7 +263,8 @@ def gc_paused():
 
 def run_loop(node, loop, csv_path: Path | None, columns) -> None:
     """A node's real-time loop between its set-up and its records, the same for the plant and
-    the ECU: SCHED_FIFO if ``node.rt_priority``, its CSV rows (``loop(writer)``; no file without
+    the ECU: SCHED_FIFO and the CPUs' wake-up latency held at 0 (:func:`cpu_latency_held`) if
+    ``node.rt_priority``, its CSV rows (``loop(writer)``; no file without
     ``csv_path``), no garbage collection inside (:func:`gc_paused`); afterwards, also after an
     error or a stop, the CSV closed, ``node._finish()`` (its summary) and its event log closed."""
     if node.rt_priority:
@@ -246,7 +272,10 @@ def run_loop(node, loop, csv_path: Path | None, columns) -> None:
     writer = CsvRows(csv_path, columns) if csv_path is not None else None
     report: dict = {}
     try:
-        with gc_paused() as report:
+        with contextlib.ExitStack() as held:
+            if node.rt_priority:        # a real-time run: no CPU may doze off under the loop
+                node.stats.cpu_latency = held.enter_context(cpu_latency_held(0))
+            report = held.enter_context(gc_paused())
             loop(writer)
     finally:
         node.stats.gc = report

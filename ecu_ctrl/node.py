@@ -154,6 +154,7 @@ class EcuStats:
     receive: dict = field(default_factory=dict)              # dbc.node_runtime.receive_report
     cpus: list = field(default_factory=list)                 # the CPUs it ran on (btms hil pins one each)
     gc: dict = field(default_factory=dict)           # dbc.node_runtime.gc_paused: what piled up meanwhile
+    cpu_latency: dict = field(default_factory=dict)  # dbc.node_runtime.cpu_latency_held (rt runs): held or why not
 
 
 @dataclass(frozen=True)

@@ -136,6 +136,7 @@ class PlantStats:
     plant_kernel: str = "python"    # the physics step that ran: c (plant_sim._plantkernel) or python
     stopped: str = ""               # the plant left its model's validity range: what, and when
     gc: dict = field(default_factory=dict)           # dbc.node_runtime.gc_paused: what piled up meanwhile
+    cpu_latency: dict = field(default_factory=dict)  # dbc.node_runtime.cpu_latency_held (rt runs): held or why not
 
 
 # ---------------------------------------------------------------------------- node

@@ -7,6 +7,7 @@ the way a third node would (dbc.MessageMonitor), not the nodes' internals.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -564,6 +565,37 @@ def test_realtime_priority_request_that_cannot_be_met_is_an_error(tmp_path):
 
     with pytest.raises(ConfigError, match="SCHED_FIFO"):
         set_realtime_priority(0)          # 0 is not a FIFO priority (EINVAL), with or without root
+
+
+def test_a_realtime_run_keeps_the_cpus_awake_and_lets_go_after(tmp_path):
+    """--rt-priority also holds the kernel's CPU wake-up latency limit at 0 µs while the loop runs
+    (/dev/cpu_dma_latency, read back from the kernel, not from the node), and only then: an
+    idle vCPU of this VM halts and comes back late (61 s at 1 kHz: 2225 and 3246 overruns without
+    it, 25-33 with it).  The summary says whether it held."""
+    import struct
+
+    from dbc.node_runtime import cpu_latency_held
+
+    dev = Path("/dev/cpu_dma_latency")
+    if not dev.exists() or not os.access(dev, os.R_OK | os.W_OK):
+        pytest.skip("no /dev/cpu_dma_latency to hold here (needs root)")
+
+    def kernel_limit_us() -> int:
+        return struct.unpack("i", dev.read_bytes()[:4])[0]
+
+    before = kernel_limit_us()
+    with cpu_latency_held(0) as held:
+        assert held == {"limit_us": 0, "held": True} and kernel_limit_us() == 0
+    assert kernel_limit_us() == before > 0
+    scn = write_scenario(tmp_path, duration_s=2.0)
+    # no ECU on the bus: the run is invalid (exit 3, safe fan throughout), its summary still written
+    proc = _run(["-m", "plant_sim.node", str(scn), "--out", str(tmp_path / "p"), "--rt-priority", "20"])
+    assert proc.returncode == 3, proc.stderr
+    assert json.loads((tmp_path / "p" / "plant_summary.json").read_text())["cpu_latency"] == {"limit_us": 0,
+                                                                                             "held": True}
+    proc = _run(["-m", "plant_sim.node", str(scn), "--out", str(tmp_path / "q")])
+    assert proc.returncode == 3, proc.stderr
+    assert json.loads((tmp_path / "q" / "plant_summary.json").read_text())["cpu_latency"] == {}
 
 
 class _ScriptedSolver(Controller):
