@@ -216,6 +216,7 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = 
             "cpu_stall_share": None if stall0 is None else (stall1 - stall0) * 1e-6 / wall,
             "achieved_factor": plant["plant_time_s"] / plant["wall_s"], "plant_finished": plant["finished"],
             "plant_overruns": h["plant_overruns"], "plant_steps": h["plant_steps"],
+            "plant_overrun_episodes": h["plant_overrun_episodes"],
             "lateness_p99_ms": h["lateness_p99_ms"], "samples": int(ok.sum()),
             "round_trip_p50_s": _pct(rt, 50), "round_trip_p99_s": _pct(rt, 99),
             "turnaround_p50_s": _pct(ta, 50), "overhead_p50_s": _pct(rt - ta, 50),
@@ -402,7 +403,8 @@ def report(d: dict) -> list[str]:
             f"({r['achieved_factor']:.2f}x achieved, finished "
             f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
             f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI)",
-            f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps, lateness p99 "
+            f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps in "
+            f"{r.get('plant_overrun_episodes')} episodes, lateness p99 "
             f"{r['lateness_p99_ms']:.2f} ms, max {r.get('lateness_max_ms', float('nan')):.2f} ms; rejects cmd "
             f"{r['cmd_rejects']} meas {r['meas_rejects']}; safe-fan steps {r.get('safe_fan_steps')}; "
             f"ECU samples without measurements {r.get('samples_without_measurements')}; "

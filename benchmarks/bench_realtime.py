@@ -98,10 +98,10 @@ def case(case_id: str, span_s: float, rt_priority: int, burners: int, tmp: Path)
     out = tmp / f"{case_id}-{burners}"
     out.mkdir()
     r = bench_netns.rig(span_s, out, True, step_s=step_s, factor=factor, rt_priority=rt_priority, burners=burners)
-    keep = ("plant_steps", "plant_overruns", "lateness_p99_ms", "lateness_max_ms", "achieved_factor",
-            "plant_finished", "safe_fan_steps", "samples", "samples_without_measurements", "bus_log_ok",
-            "bus_log_problems", "round_trip_p50_s", "round_trip_p99_s", "cpu_stall_share", "load", "load_end",
-            "plant_time_s", "wall_s", "cmd_rejects", "meas_rejects")
+    keep = ("plant_steps", "plant_overruns", "plant_overrun_episodes", "lateness_p99_ms", "lateness_max_ms",
+            "achieved_factor", "plant_finished", "safe_fan_steps", "samples", "samples_without_measurements",
+            "bus_log_ok", "bus_log_problems", "round_trip_p50_s", "round_trip_p99_s", "cpu_stall_share", "load",
+            "load_end", "plant_time_s", "wall_s", "cmd_rejects", "meas_rejects")
     return dict(id=case_id, plant_step_s=step_s, realtime_factor=factor, window_s=span_s, rt_priority=rt_priority,
                 burners=burners, **{k: r[k] for k in keep})
 
@@ -137,7 +137,8 @@ def _case_line(c: dict) -> str:
     share = 100 * c["plant_overruns"] / max(c["plant_steps"], 1)
     return (f"{c['id']}: {c['plant_time_s']:.0f} s of UDDS, SCHED_FIFO {c['rt_priority'] or 'off'}, burners "
             f"{c['burners']}, load {c['load'][0]:.2f} -> {c['load_end'][0]:.2f}: plant overruns {c['plant_overruns']} "
-            f"of {c['plant_steps']} ({share:.3f} %), lateness p99 {c['lateness_p99_ms']:.2f} ms max "
+            f"of {c['plant_steps']} ({share:.3f} %) in {c['plant_overrun_episodes']} episodes, lateness p99 "
+            f"{c['lateness_p99_ms']:.2f} ms max "
             f"{c['lateness_max_ms']:.2f} ms, {c['achieved_factor']:.2f}x achieved, bus log ok {c['bus_log_ok']}, "
             f"ECU samples without measurements {c['samples_without_measurements']}")
 

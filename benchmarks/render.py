@@ -527,7 +527,8 @@ def block_realtime(d, exp) -> str:
         rows.append([f"`{c['id']}`", f"{c['plant_step_s'] * 1e3:g} ms, {c['realtime_factor']:g}×", span,
                      f"{c['rt_priority'] or 'off'}, {c['burners']}",
                      f"{c['load'][0]:.1f} → {c['load_end'][0]:.1f}",
-                     f"{c['plant_overruns']} of {c['plant_steps']} ({share:.3f} %)", target,
+                     f"{c['plant_overruns']} of {c['plant_steps']} ({share:.3f} %)"
+                     + (f", {c['plant_overrun_episodes']} episodes" if "plant_overrun_episodes" in c else ""), target,
                      f"{c['lateness_p99_ms']:.2f} / {c['lateness_max_ms']:.2f}",
                      str(c["samples_without_measurements"]), "valid" if c["bus_log_ok"] else "not valid",
                      _floor_text(floor[c["burners"]]) if c["burners"] in floor else "-"])

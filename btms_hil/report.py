@@ -95,6 +95,7 @@ def _hil_summary(scn: Scenario, rec: RunRecord, fine: RunRecord, out: Path) -> d
              fallback_samples=ecu["fallback_steps"], meas_invalid_steps=ecu["meas_invalid_steps"],
              meas_rejects=sum(sum(r.values()) for r in ecu["meas_rejects"].values()),
              plant_overruns=plant["overruns"], plant_steps=plant["steps"],
+             plant_overrun_episodes=plant.get("overrun_episodes", math.nan),
              lateness_p50_ms=plant["lateness_p50_ms"], lateness_p99_ms=plant["lateness_p99_ms"],
              lateness_max_ms=plant["lateness_max_ms"], cmd_rejects=sum(plant["cmd_rejects"].values()),
              safe_fan_steps=plant["safe_fan_steps"], actuation_delay_p50_s=plant["actuation_delay_p50_s"],

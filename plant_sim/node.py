@@ -113,6 +113,7 @@ class PlantStats:
     realtime_factor: float = 1.0
     step_s: float = 0.01
     overruns: int = 0
+    overrun_episodes: int = 0       # runs of consecutive overruns: one stall of the machine counts once
     lateness_p50_ms: float = math.nan
     lateness_p99_ms: float = math.nan
     lateness_max_ms: float = math.nan
@@ -317,6 +318,7 @@ class PlantNode:
         due, prepared = self.due, self._prepared
         safe = self.safe_command()
         last_step = None
+        last_over = -2                  # the last step that overran
         row_late = diag_late = 0.0
         delay = math.nan
         t0 = self._t0 = clock()
@@ -390,6 +392,8 @@ class PlantNode:
             done = clock()
             if done > deadline + wall_step:
                 st.overruns += 1
+                st.overrun_episodes += last_over != k - 1
+                last_over = k
             if trace is not None:
                 trace.add(k, deadline, now, t_chosen, t_sent, t_rec, done, self._pack_s, n_frames)
             # bookkeeping after the step's real-time work, in its slack before the next deadline (a

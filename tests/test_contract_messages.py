@@ -135,3 +135,31 @@ def test_plant_heat_closes_the_module_energy_balance(kernel):
 def test_plant_heat_is_negative_when_the_air_heats_the_module():
     _, rec = _heat_record(20.0, initial_temp_c=10.0, cabin_temp_c=40.0, kernel="python")
     assert len(rec) > 20 and np.all(rec[1:, 3] < 0.0)
+
+
+def test_overruns_are_counted_per_step_and_per_episode():
+    """An overrun is a step whose work ends after the next deadline; one stall of the machine that
+    makes several consecutive steps late is one episode (the plant catches up without skipping a
+    step).  On plant time, with stalls injected into the physics step at chosen steps (in wall
+    steps w): 2.5 w at step 10 makes 10 and 11 late, 1.5 w at 20 only 20, 1.6 w at 30 and at 31
+    make 30-32 late, 1.5 w at 40 and at 42 are two episodes with 41 in time: 8 steps, 5 episodes."""
+    scn = scenario_from_mapping({"name": "stalls", "cycle": "us06", "duration_s": 1.0,
+                                 "plant": {"step_s": 0.01, "initial_temp_c": 30.0}}, "test")
+    bus = can.Bus(interface="virtual", channel=f"stalls-{uuid.uuid4().hex[:8]}")
+    now = [0.0]
+    try:
+        node = build_node(scn, bus, clock=lambda: now[0], sleep=lambda dt: now.__setitem__(0, now[0] + dt),
+                          echo_events=False)
+        wall_step = node.step_s / node.rtf
+        stall = {10: 2.5, 20: 1.5, 30: 1.6, 31: 1.6, 40: 1.5, 42: 1.5}
+        physics = node.plant.step
+
+        def stalled_step(*args, **kw):
+            now[0] += stall.get(node.stats.steps, 0.0) * wall_step
+            return physics(*args, **kw)
+
+        node.plant.step = stalled_step
+        stats = node.run()
+    finally:
+        bus.shutdown()
+    assert stats.finished and (stats.overruns, stats.overrun_episodes) == (8, 5)
