@@ -161,6 +161,32 @@ def cpu_stall_us() -> int | None:
     return int(line.rsplit("total=", 1)[1])
 
 
+def cpu_jiffies() -> dict[str, tuple[int, int]] | None:
+    """Per CPU of /proc/stat ('cpu', 'cpu0', ...): (steal, total) in clock ticks.  Steal is time
+    the hypervisor ran something else while this vCPU wanted to run: what no software in the
+    guest can win back.  None where there is no /proc/stat."""
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return None
+    out = {}
+    for line in lines:
+        if not line.startswith("cpu"):
+            break
+        name, *ticks = line.split()
+        vals = [int(x) for x in ticks[:8]]
+        out[name] = (vals[7] if len(vals) > 7 else 0, sum(vals))
+    return out
+
+
+def steal_share(before, after, cpu: str = "cpu") -> float | None:
+    """The share of ``cpu``'s ticks between two :func:`cpu_jiffies` the hypervisor stole."""
+    if not before or not after or cpu not in before or cpu not in after:
+        return None
+    dsteal, dtotal = (a - b for a, b in zip(after[cpu], before[cpu]))
+    return dsteal / dtotal if dtotal > 0 else None
+
+
 def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = PLANT_STEP_S,
         factor: float = RIG_FACTOR, rt_priority: int = 0, burners: int = 0, scenario: str = RIG_SCENARIO) -> dict:
     """``btms hil --netns`` (we are inside the namespace already) on UDDS, rule-based thermostat;
@@ -183,7 +209,7 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = 
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     burn = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(burners)]
     load = _load()
-    stall0 = cpu_stall_us()
+    stall0, ticks0 = cpu_stall_us(), cpu_jiffies()
     t0 = time.perf_counter()
     try:
         rc = subprocess.run([sys.executable, "-m", "btms_hil.cli", "hil", str(path), "--netns", "--quiet", "--out",
@@ -197,7 +223,7 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = 
             b.kill()
             b.wait()
     wall = time.perf_counter() - t0
-    stall1 = cpu_stall_us()
+    stall1, ticks1 = cpu_stall_us(), cpu_jiffies()
     run = out / "run"
     rep = json.loads((run / "hil.json").read_text())
     ecu = read_csv(run / "ecu.csv")
@@ -214,6 +240,8 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = 
             "load_end": _load(), "plant_wall_s": plant["wall_s"],
             # share of the run's wall time in which some task on this host waited for a CPU
             "cpu_stall_share": None if stall0 is None else (stall1 - stall0) * 1e-6 / wall,
+            # share of the plant's CPU (the second; all CPUs when not pinned) the hypervisor took away
+            "steal_share": steal_share(ticks0, ticks1, "cpu1" if pin_cpus else "cpu"),
             "achieved_factor": plant["plant_time_s"] / plant["wall_s"], "plant_finished": plant["finished"],
             "plant_overruns": h["plant_overruns"], "plant_steps": h["plant_steps"],
             "plant_overrun_episodes": h["plant_overrun_episodes"],
@@ -402,7 +430,8 @@ def report(d: dict) -> list[str]:
             f"plant step at {r['realtime_factor']:g}x{' (--pin-cpus)' if r.get('pin_cpus') else ''} "
             f"({r['achieved_factor']:.2f}x achieved, finished "
             f"{r['plant_finished']}), {r['bus']}, load {r['load'][0]:.2f} -> {r['load_end'][0]:.2f}, some task "
-            f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI)",
+            f"waited for a CPU {100 * (r['cpu_stall_share'] or float('nan')):.0f} % of the time (PSI), steal "
+            f"{100 * (r.get('steal_share') or float('nan')):.1f} % of the plant's CPU",
             f"  plant overruns {r['plant_overruns']} of {r['plant_steps']} steps in "
             f"{r.get('plant_overrun_episodes')} episodes, lateness p99 "
             f"{r['lateness_p99_ms']:.2f} ms, max {r.get('lateness_max_ms', float('nan')):.2f} ms; rejects cmd "

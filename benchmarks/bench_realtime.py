@@ -63,7 +63,7 @@ def cyclictest(duration_s: float, period_s: float, priority: int, burners: int) 
     cmd = [exe, "-m", "-q", "-t", "1", "-a", str(PLANT_CPU), "-i", str(round(period_s * 1e6)),
            "-D", f"{max(1, round(duration_s))}", "-h", str(HIST_US), *(["-p", str(priority)] if priority else [])]
     burn = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(burners)]
-    load = bench_netns._load()
+    load, ticks0 = bench_netns._load(), bench_netns.cpu_jiffies()
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
     finally:
@@ -73,7 +73,9 @@ def cyclictest(duration_s: float, period_s: float, priority: int, burners: int) 
     if out.returncode != 0:
         return dict(base, measured=False, why=f"cyclictest exit {out.returncode}: {out.stderr.strip()[:200]}")
     counts = parse_cyclictest(out.stdout, period_s)
-    return dict(base, measured=True, command=" ".join(cmd[1:]), load=load, load_end=bench_netns._load(), **counts)
+    steal = bench_netns.steal_share(ticks0, bench_netns.cpu_jiffies(), f"cpu{PLANT_CPU}")
+    return dict(base, measured=True, command=" ".join(cmd[1:]), load=load, load_end=bench_netns._load(),
+                steal_share=steal, **counts)
 
 
 def parse_cyclictest(text: str, period_s: float) -> dict:
@@ -100,8 +102,8 @@ def case(case_id: str, span_s: float, rt_priority: int, burners: int, tmp: Path)
     r = bench_netns.rig(span_s, out, True, step_s=step_s, factor=factor, rt_priority=rt_priority, burners=burners)
     keep = ("plant_steps", "plant_overruns", "plant_overrun_episodes", "lateness_p99_ms", "lateness_max_ms",
             "achieved_factor", "plant_finished", "safe_fan_steps", "samples", "samples_without_measurements",
-            "bus_log_ok", "bus_log_problems", "round_trip_p50_s", "round_trip_p99_s", "cpu_stall_share", "load",
-            "load_end", "plant_time_s", "wall_s", "cmd_rejects", "meas_rejects")
+            "bus_log_ok", "bus_log_problems", "round_trip_p50_s", "round_trip_p99_s", "cpu_stall_share", "steal_share",
+            "load", "load_end", "plant_time_s", "wall_s", "cmd_rejects", "meas_rejects")
     return dict(id=case_id, plant_step_s=step_s, realtime_factor=factor, window_s=span_s, rt_priority=rt_priority,
                 burners=burners, **{k: r[k] for k in keep})
 
@@ -130,7 +132,8 @@ def _floor_line(f: dict) -> str:
         return f"floor: not measured ({f['why']})"
     return (f"floor: cyclictest {f['duration_s']:g} s, {f['period_s'] * 1e3:g} ms period, CPU {f['cpu']}, "
             f"SCHED_FIFO {f['priority'] or 'off'}, burners {f['burners']}, load {f['load'][0]:.2f}: max "
-            f"{f['max_us']} µs, {f['later_than_period']} of {f['wakeups']} wake-ups later than the period")
+            f"{f['max_us']} µs, {f['later_than_period']} of {f['wakeups']} wake-ups later than the period, steal "
+            f"{_pct(f.get('steal_share'))}")
 
 
 def _case_line(c: dict) -> str:
@@ -140,7 +143,12 @@ def _case_line(c: dict) -> str:
             f"of {c['plant_steps']} ({share:.3f} %) in {c['plant_overrun_episodes']} episodes, lateness p99 "
             f"{c['lateness_p99_ms']:.2f} ms max "
             f"{c['lateness_max_ms']:.2f} ms, {c['achieved_factor']:.2f}x achieved, bus log ok {c['bus_log_ok']}, "
-            f"ECU samples without measurements {c['samples_without_measurements']}")
+            f"ECU samples without measurements {c['samples_without_measurements']}, steal "
+            f"{_pct(c.get('steal_share'))} of the plant's CPU")
+
+
+def _pct(share) -> str:
+    return "-" if share is None else f"{100 * share:.1f} %"
 
 
 def main(argv=None) -> int:

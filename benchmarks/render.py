@@ -507,7 +507,13 @@ def _floor_text(f) -> str:
     if not f["measured"]:
         return f"not measured ({f['why']})"
     return (f"{f['later_than_period']} of {f['wakeups']} wake-ups later than {f['period_s'] * 1e3:g} ms, max "
-            f"{f['max_us'] / 1e3:.2f} ms (load {f['load'][0]:.1f})")
+            f"{f['max_us'] / 1e3:.2f} ms (load {f['load'][0]:.1f}, steal {_steal(f)})")
+
+
+def _steal(d) -> str:
+    """The hypervisor's steal on the plant's CPU (bench_netns.steal_share), '-' where not recorded."""
+    share = d.get("steal_share")
+    return "-" if share is None else f"{100 * share:.1f} %"
 
 
 def block_realtime(d, exp) -> str:
@@ -518,7 +524,7 @@ def block_realtime(d, exp) -> str:
     floor = {f["burners"]: f for f in d["floor"]}
     head = ["case", "plant step, real time", "span", "SCHED_FIFO, burners", "load avg, start → end",
             "plant steps overran", "target", "lateness p99 / max [ms]", "ECU samples without measurements",
-            "bus log", "the machine's floor (cyclictest, same period and CPU)"]
+            "bus log", "steal (plant's CPU)", "the machine's floor (cyclictest, same period and CPU)"]
     rows = []
     for c in d["cases"]:
         share = 100 * c["plant_overruns"] / max(c["plant_steps"], 1)
@@ -530,7 +536,7 @@ def block_realtime(d, exp) -> str:
                      f"{c['plant_overruns']} of {c['plant_steps']} ({share:.3f} %)"
                      + (f", {c['plant_overrun_episodes']} episodes" if "plant_overrun_episodes" in c else ""), target,
                      f"{c['lateness_p99_ms']:.2f} / {c['lateness_max_ms']:.2f}",
-                     str(c["samples_without_measurements"]), "valid" if c["bus_log_ok"] else "not valid",
+                     str(c["samples_without_measurements"]), "valid" if c["bus_log_ok"] else "not valid", _steal(c),
                      _floor_text(floor[c["burners"]]) if c["burners"] in floor else "-"])
     for r in (exp or {}).get("runs", []):
         if r["id"] not in ("host_calgary_vancouver", "vm_us06"):
@@ -543,7 +549,7 @@ def block_realtime(d, exp) -> str:
                      f"{r.get('rt_priority') or 'off'}, 0", f"{r['load_start'][0]:.1f} → {r['load_end'][0]:.1f}",
                      f"{h['plant_overruns']} of {h['plant_steps']} ({share:.3f} %)", target,
                      f"{h['lateness_p99_ms']:.2f} / -", str(h.get("meas_invalid_steps", "-")),
-                     "valid" if r["bus_log_ok"] else f"not valid ({len(r['bus_log_problems'])} problems)", "-"])
+                     "valid" if r["bus_log_ok"] else f"not valid ({len(r['bus_log_problems'])} problems)", "-", "-"])
     text = (f"`{d['command']}`, {d['started']}, commit {d['host'].get('commit')}, {d['host']['cpus']} CPUs, "
             f"kernel {d['host']['kernel']}; an overrun is a plant step finished more than one step after its "
             f"deadline (plant_sim/node.py). A wake-up of the machine's own C reference loop later than the "
