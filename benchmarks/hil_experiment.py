@@ -37,6 +37,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(Path(__file__).resolve().parent) not in sys.path:      # bench_netns (benchmarks/ is not a package)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 RUNS = ROOT / "runs" / "hil_experiment"
 VM = ROOT / "launch_scripts" / "vcan-vm"
 RUN_HIL = ROOT / "launch_scripts" / "run-hil"
@@ -70,6 +72,18 @@ class RunFailed(RuntimeError):
 
 def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
+
+
+def _cpu_jiffies():
+    from bench_netns import cpu_jiffies  # benchmarks/ is on sys.path (see the top)
+
+    return cpu_jiffies()
+
+
+def _steal_share(before, after):
+    from bench_netns import steal_share
+
+    return steal_share(before, after)
 
 
 def _qemu_count() -> int:
@@ -166,7 +180,7 @@ def record(run_id: str, vm_timeout_s: int, rt_priority: int = 0) -> dict:
     where = RUNS_PLAN[run_id][1]
     out = RUNS / run_id
     py = sys.executable
-    load_start, qemu_before = _load(), _qemu_count()
+    load_start, qemu_before, ticks0 = _load(), _qemu_count(), _cpu_jiffies()
     t0 = time.perf_counter()
     extra = {}
     if where == "vm":
@@ -187,6 +201,8 @@ def record(run_id: str, vm_timeout_s: int, rt_priority: int = 0) -> dict:
     meta = dict(wall_s=time.perf_counter() - t0, rt_priority=rt_priority, load_start=load_start,
                 load_after_record=load_mid,
                 load_end=_load(), qemu_running=max(qemu_before, qemu_after),
+                # the hypervisor's steal over all CPUs during the run (a VM run's qemu uses either)
+                steal_share=_steal_share(ticks0, _cpu_jiffies()),
                 measured_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **extra)
     (out / "experiment_run.json").write_text(json.dumps(meta, indent=1) + "\n")
     return meta
@@ -242,7 +258,8 @@ def main(argv=None) -> int:
         runs[run_id] = r
         h, m, c = r["hil"], r["mil"], r["comparison"]
         print(f"# {run_id}: {r['cycle']} {r['duration_s']:.0f} s, {r['realtime_factor']:g}x, {r['bus']} "
-              f"({r['mode']}); load {r['load_start']} -> {r['load_end']}, qemu running {r['qemu_running']}")
+              f"({r['mode']}); load {r['load_start']} -> {r['load_end']}, qemu running {r['qemu_running']}, steal "
+              f"{100 * (r.get('steal_share') or float('nan')):.1f} %")
         print(f"  peak HIL {h['peak_temp_c']:.3f} / MIL {m['peak_temp_c']:.3f} degC, max |dT| "
               f"{c['max_abs_temp_diff_k']:.2e} K; fan effort HIL {h['fan_effort_m2ps']:.4g} / MIL "
               f"{m['fan_effort_m2ps']:.4g} m^2/s")
