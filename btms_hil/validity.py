@@ -93,7 +93,9 @@ def hil_verdict(plant: dict, ecu: dict, log, cmp: dict, limits, *, faults: bool 
     steps = int(plant.get("steps") or 0)
     over = int(plant.get("overruns") or 0)
     share = over / steps if steps else (1.0 if over else 0.0)
-    add(Check("plant overruns", _within(share, limits.overrun_share_max), f"{share:.2%} ({over} of {steps} steps)",
+    episodes = plant.get("overrun_episodes")        # runs of consecutive late steps (older summaries: none)
+    add(Check("plant overruns", _within(share, limits.overrun_share_max),
+              f"{share:.2%} ({over} of {steps} steps" + (f" in {episodes} episodes)" if over and episodes else ")"),
               f"{limits.overrun_share_max:.2%}"))
     late_s = _num(plant.get("lateness_max_ms")) * 1e-3 * rtf          # wall ms -> plant s
     add(Check("worst plant lateness", _within(late_s, limits.lateness_max_s),

@@ -117,7 +117,10 @@ def test_with_faults_only_real_time_judges():
     v = _judge(plant, ecu, cmp, faults=True)
     assert v.valid and sum(not c.ok for c in v.checks) == 2     # both reported, not judged
     plant["overruns"] = 5000
-    assert _judge(plant, ecu, cmp, faults=True).reasons[0].startswith("plant overruns: 50.00%")
+    assert _judge(plant, ecu, cmp, faults=True).reasons[0].startswith("plant overruns: 50.00% (5000 of 10000 steps)")
+    plant["overrun_episodes"] = 3               # the reason says how many stalls made them
+    assert _judge(plant, ecu, cmp, faults=True).reasons[0].startswith(
+        "plant overruns: 50.00% (5000 of 10000 steps in 3 episodes)")
 
 
 def test_a_plant_out_of_its_models_range_is_invalid_whatever_else():
