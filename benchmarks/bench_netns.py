@@ -179,6 +179,13 @@ def cpu_jiffies() -> dict[str, tuple[int, int]] | None:
     return out
 
 
+def plant_cpu() -> int:
+    """The CPU ``btms hil --pin-cpus`` gives the plant (dbc.node_runtime.node_cpus)."""
+    from dbc.node_runtime import node_cpus
+
+    return (node_cpus(required=False) or (0,))[0]
+
+
 def steal_share(before, after, cpu: str = "cpu") -> float | None:
     """The share of ``cpu``'s ticks between two :func:`cpu_jiffies` the hypervisor stole."""
     if not before or not after or cpu not in before or cpu not in after:
@@ -240,8 +247,8 @@ def rig(duration_s: float, out: Path, pin_cpus: bool = True, *, step_s: float = 
             "load_end": _load(), "plant_wall_s": plant["wall_s"],
             # share of the run's wall time in which some task on this host waited for a CPU
             "cpu_stall_share": None if stall0 is None else (stall1 - stall0) * 1e-6 / wall,
-            # share of the plant's CPU (the second; all CPUs when not pinned) the hypervisor took away
-            "steal_share": steal_share(ticks0, ticks1, "cpu1" if pin_cpus else "cpu"),
+            # share of the plant's CPU (all CPUs when not pinned) the hypervisor took away
+            "steal_share": steal_share(ticks0, ticks1, f"cpu{plant_cpu()}" if pin_cpus else "cpu"),
             "achieved_factor": plant["plant_time_s"] / plant["wall_s"], "plant_finished": plant["finished"],
             "plant_overruns": h["plant_overruns"], "plant_steps": h["plant_steps"],
             "plant_overrun_episodes": h["plant_overrun_episodes"],

@@ -46,7 +46,7 @@ if str(ROOT) not in sys.path:
 
 import bench_netns  # noqa: E402  (benchmarks/ is not a package)
 
-PLANT_CPU = 1          # btms hil --pin-cpus puts the plant on the second CPU (dbc.node_runtime.node_cpus)
+PLANT_CPU = bench_netns.plant_cpu()      # where btms hil --pin-cpus puts the plant
 #: id -> (plant step [s], real-time factor)
 CASES = {"udds_1ms_1x": (0.001, 1.0), "udds_10ms_10x": (0.01, 10.0)}
 HIST_US = 20000        # cyclictest's histogram reaches 20 ms; later wake-ups count as overflows

@@ -39,6 +39,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(Path(__file__).resolve().parent) not in sys.path:      # bench_netns (benchmarks/ is not a package)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_netns import cpu_jiffies, steal_share  # noqa: E402
+
 RUNS = ROOT / "runs" / "hil_experiment"
 VM = ROOT / "launch_scripts" / "vcan-vm"
 RUN_HIL = ROOT / "launch_scripts" / "run-hil"
@@ -72,18 +74,6 @@ class RunFailed(RuntimeError):
 
 def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
-
-
-def _cpu_jiffies():
-    from bench_netns import cpu_jiffies  # benchmarks/ is on sys.path (see the top)
-
-    return cpu_jiffies()
-
-
-def _steal_share(before, after):
-    from bench_netns import steal_share
-
-    return steal_share(before, after)
 
 
 def _qemu_count() -> int:
@@ -180,7 +170,7 @@ def record(run_id: str, vm_timeout_s: int, rt_priority: int = 0) -> dict:
     where = RUNS_PLAN[run_id][1]
     out = RUNS / run_id
     py = sys.executable
-    load_start, qemu_before, ticks0 = _load(), _qemu_count(), _cpu_jiffies()
+    load_start, qemu_before, ticks0 = _load(), _qemu_count(), cpu_jiffies()
     t0 = time.perf_counter()
     extra = {}
     if where == "vm":
@@ -202,7 +192,7 @@ def record(run_id: str, vm_timeout_s: int, rt_priority: int = 0) -> dict:
                 load_after_record=load_mid,
                 load_end=_load(), qemu_running=max(qemu_before, qemu_after),
                 # the hypervisor's steal over all CPUs during the run (a VM run's qemu uses either)
-                steal_share=_steal_share(ticks0, _cpu_jiffies()),
+                steal_share=steal_share(ticks0, cpu_jiffies()),
                 measured_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **extra)
     (out / "experiment_run.json").write_text(json.dumps(meta, indent=1) + "\n")
     return meta
