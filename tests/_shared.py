@@ -78,10 +78,9 @@ def slowdown() -> float:
 
 def slowdown_now() -> float:
     """:func:`slowdown` with the calibration loop timed again now (~0.1 s here, ~2 s in the VM guest)."""
-    env = os.environ.get("BTMS_TEST_SLOWDOWN")
-    if env:
-        return max(1.0, float(env))
-    return max(1.0, refresh_calibration(force=True), load_per_cpu())
+    if not os.environ.get("BTMS_TEST_SLOWDOWN"):
+        refresh_calibration(force=True)
+    return slowdown()
 
 
 #: the guest slowdown at which the vcan tests' rig runs (0.1 s plant step) go at 1x: the idle VM
